@@ -1,0 +1,308 @@
+"""A folder of photos of one object (+ optional boxes, masks, ground-truth cameras).
+
+Layouts understood (see `load_photo_set`):
+    DIR/*.jpg|*.jpeg|*.png                     images directly in the folder, or
+    DIR/images/*.jpg ...                       the CO3D / RelPose++ / RayDiffusion layout;
+    DIR/bboxes.json                            optional boxes (mapping or sorted list),
+    DIR/masks/<stem>.png                       optional masks (box = pixels > 0.4 full scale),
+    DIR/cameras_gt.json                        optional ground truth (DESIGN.md format).
+
+Boxes and masks are in the coordinates of the displayed (EXIF-rotated) photo, with one
+exception that matches the tools that ship such files (they ignore EXIF): when a photo carries an
+EXIF rotation, a mask whose size equals the *stored* size is rotated with the photo, and boxes
+are taken as stored-pixel boxes (and rotated) unless they only fit the displayed photo.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from relpose_cli.data.images import (
+    Box,
+    Crop,
+    check_box,
+    image_info,
+    make_crop,
+    mask_box,
+    orient_box,
+    read_image,
+    read_mask,
+)
+from relpose_cli.errors import RelposeError
+from relpose_cli.log import logger
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+BBOX_FILE = "bboxes.json"
+MASK_DIR = "masks"
+GT_FILE = "cameras_gt.json"
+
+
+@dataclass
+class GtCamera:
+    """Ground-truth camera, OpenCV world-to-camera: x_cam = R @ X + t. K (3, 3) in pixels."""
+
+    R: np.ndarray
+    t: np.ndarray
+    K: np.ndarray
+    width: int
+    height: int
+
+
+@dataclass
+class PhotoSet:
+    """The photos of one object. boxes[i]: object box in displayed pixels, or None (whole image).
+
+    sizes[i] = (width, height) of the displayed photo; orientations[i] = its EXIF orientation.
+    """
+
+    root: Path
+    paths: list[Path]
+    names: list[str]
+    boxes: list[Box] | None = None
+    gt: dict[str, GtCamera] | None = None
+    sizes: list[tuple[int, int]] = field(default_factory=list)
+    orientations: list[int] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+
+def _image_folder(path: Path) -> Path:
+    if not path.exists():
+        raise RelposeError(f"photo folder not found: {path}")
+    if not path.is_dir():
+        raise RelposeError(f"{path} is not a folder (give the folder that holds the photos)")
+    sub = path / "images"
+    return sub if sub.is_dir() else path
+
+
+def _list_images(folder: Path) -> list[Path]:
+    images, skipped = [], []
+    for p in sorted(folder.iterdir(), key=lambda q: q.name):
+        if p.name.startswith(".") or not p.is_file():
+            continue
+        (images if p.suffix.lower() in IMAGE_SUFFIXES else skipped).append(p)
+    if skipped:
+        logger.info("ignoring %d non-image file(s) in %s: %s", len(skipped), folder,
+                    ", ".join(p.name for p in skipped[:5]) + (" ..." if len(skipped) > 5 else ""))
+    return images
+
+
+def _check_duplicates(paths: list[Path]) -> None:
+    seen: dict[str, str] = {}
+    for p in paths:
+        digest = hashlib.sha1(p.read_bytes()).hexdigest()
+        if digest in seen:
+            raise RelposeError(f"the same image appears twice: {seen[digest]} and {p.name}")
+        seen[digest] = p.name
+
+
+def _load_json(path: Path, what: str) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RelposeError(f"{what} not found: {path}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RelposeError(f"{what} {path} is not valid JSON: {e}") from None
+
+
+def _raw_size(w: int, h: int, orient: int) -> tuple[int, int]:
+    return (h, w) if orient in (5, 6, 7, 8) else (w, h)
+
+
+def _fits(box: Box, w: int, h: int) -> bool:
+    tol = 0.01 * max(w, h) + 1.0
+    return box[0] >= -tol and box[1] >= -tol and box[2] <= w + tol and box[3] <= h + tol
+
+
+def _orient_given_box(box: Any, name: str, w: int, h: int, orient: int) -> Box:
+    """Interpret a user box (stored-pixel frame when the photo has an EXIF rotation)."""
+    b = check_box(box, 10**9, 10**9, name)  # validates numbers / order only
+    if orient != 1:
+        rw, rh = _raw_size(w, h, orient)
+        if _fits(b, rw, rh):
+            b = orient_box(b, orient, rw, rh)
+        else:
+            logger.info("box of %s fits only the EXIF-rotated photo; using it as is", name)
+    return check_box(b, w, h, name)
+
+
+def _read_bboxes(path: Path, names: list[str]) -> list[Any]:
+    data = _load_json(path, "bounding-box file")
+    if isinstance(data, list):
+        if len(data) != len(names):
+            raise RelposeError(
+                f"{path.name} lists {len(data)} boxes but the folder has {len(names)} images "
+                "(a list must give one box per image in sorted file-name order)"
+            )
+        return data
+    if isinstance(data, dict):
+        by_key = {str(k): v for k, v in data.items()}
+        out, missing = [], []
+        for n in names:
+            key = n if n in by_key else Path(n).stem if Path(n).stem in by_key else None
+            if key is None:
+                missing.append(n)
+            else:
+                out.append(by_key.pop(key))
+        if missing:
+            raise RelposeError(
+                f"{path.name} has no box for {', '.join(missing[:3])}"
+                + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+            )
+        if by_key:
+            logger.warning("%s: ignoring boxes for unknown images: %s", path.name,
+                           ", ".join(list(by_key)[:5]))
+        return out
+    raise RelposeError(f"{path.name} must be a JSON object {{name: [x1, y1, x2, y2]}} or a list")
+
+
+def _mask_boxes(folder: Path, names: list[str], sizes, orients) -> list[Box]:
+    if not folder.is_dir():
+        raise RelposeError(f"mask folder not found: {folder}")
+    stems = [Path(n).stem for n in names]
+    if len(set(stems)) != len(stems):
+        raise RelposeError("two images share a file stem, so their masks cannot be told apart")
+    boxes = []
+    for name, stem, (w, h), orient in zip(names, stems, sizes, orients, strict=True):
+        cands = [p for p in folder.glob(stem + ".*") if p.suffix.lower() == ".png"]
+        if not cands:
+            raise RelposeError(f"no mask for {name} in {folder} (expected {stem}.png)")
+        mask = read_mask(cands[0])
+        mh, mw = mask.shape
+        box = mask_box(mask)
+        if box is None:
+            raise RelposeError(f"mask {cands[0]} is empty (no pixel above 0.4 of full scale)")
+        rw, rh = _raw_size(w, h, orient)
+        if (mw, mh) == (w, h):
+            pass
+        elif orient != 1 and (mw, mh) == (rw, rh):
+            box = orient_box(box, orient, rw, rh)  # mask drawn on the stored pixels
+        elif abs(mw / mh - w / h) < 0.01:
+            s = w / mw
+            box = (box[0] * s, box[1] * s, box[2] * s, box[3] * s)  # a scaled mask
+        else:
+            raise RelposeError(f"mask {cands[0].name} is {mw}x{mh} but {name} is {w}x{h}")
+        boxes.append(check_box(box, w, h, name))
+    return boxes
+
+
+def _as_matrix(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise RelposeError(f"{what} must be numbers with shape {shape}") from None
+    if a.shape != shape or not np.all(np.isfinite(a)):
+        raise RelposeError(f"{what} must be finite numbers with shape {shape}, got {a.shape}")
+    return a
+
+
+def read_gt(path: Path, names: list[str]) -> dict[str, GtCamera]:
+    """Parse cameras_gt.json (frames keyed by file name) for the given image names."""
+    data = _load_json(path, "ground-truth file")
+    frames = data.get("frames") if isinstance(data, dict) else None
+    if not isinstance(frames, list):
+        raise RelposeError(f"{path.name}: expected an object with a 'frames' list")
+    conv = str(data.get("convention", "opencv"))
+    if "opencv" not in conv.lower():
+        raise RelposeError(f"{path.name}: unsupported convention {conv!r} (need opencv)")
+    gt: dict[str, GtCamera] = {}
+    for k, fr in enumerate(frames):
+        where = f"{path.name} frames[{k}]"
+        if not isinstance(fr, dict) or not isinstance(fr.get("file"), str):
+            raise RelposeError(f"{where}: missing 'file'")
+        name = Path(fr["file"]).name
+        try:
+            width, height = int(fr["width"]), int(fr["height"])
+        except (KeyError, TypeError, ValueError):
+            raise RelposeError(f"{where}: 'width' and 'height' must be integers") from None
+        R = _as_matrix(fr.get("R"), (3, 3), f"{where}.R")
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+            raise RelposeError(f"{where}.R is not a rotation matrix")
+        gt[name] = GtCamera(R=R, t=_as_matrix(fr.get("t"), (3,), f"{where}.t"),
+                            K=_as_matrix(fr.get("K"), (3, 3), f"{where}.K"),
+                            width=width, height=height)
+    missing = [n for n in names if n not in gt]
+    if missing:
+        logger.warning("%s has no camera for %d image(s): %s", path.name, len(missing),
+                       ", ".join(missing[:5]))
+    return {n: gt[n] for n in names if n in gt}
+
+
+def load_photo_set(
+    path: str | Path,
+    bboxes: str | Path | None = None,
+    masks: str | Path | None = None,
+    min_images: int = 2,
+    auto: bool = True,
+) -> PhotoSet:
+    """Find the photos in `path` (or `path/images/`), sorted by file name, with their boxes.
+
+    bboxes: a bboxes.json (mapping name -> [x1, y1, x2, y2], or a list in sorted-name order);
+    masks: a folder of <stem>.png masks. With neither and `auto`, DIR/bboxes.json, then DIR/masks/,
+    is used when present. GT cameras come from DIR/cameras_gt.json when present.
+    Raises RelposeError for a missing/empty folder, too few or duplicate images, bad boxes.
+    """
+    root = Path(path)
+    folder = _image_folder(root)
+    paths = _list_images(folder)
+    if not paths:
+        raise RelposeError(f"no JPEG/PNG images in {folder}")
+    if len(paths) < min_images:
+        raise RelposeError(f"need at least {min_images} images, found {len(paths)} in {folder}")
+    lower = [p.name.lower() for p in paths]
+    if len(set(lower)) != len(lower):
+        raise RelposeError(f"{folder} has file names that differ only in case")
+    _check_duplicates(paths)
+    names = [p.name for p in paths]
+    sizes, orients = [], []
+    for p in paths:
+        w, h, o = image_info(p)
+        sizes.append((w, h))
+        orients.append(o)
+
+    if auto and bboxes is None and masks is None:
+        if (root / BBOX_FILE).is_file():
+            bboxes = root / BBOX_FILE
+        elif (root / MASK_DIR).is_dir():
+            masks = root / MASK_DIR
+    boxes: list[Box] | None = None
+    if bboxes is not None:
+        bpath = Path(bboxes)
+        raw = _read_bboxes(bpath, names)
+        boxes = [_orient_given_box(b, n, w, h, o)
+                 for b, n, (w, h), o in zip(raw, names, sizes, orients, strict=True)]
+        logger.info("boxes from %s", bpath)
+    elif masks is not None:
+        boxes = _mask_boxes(Path(masks), names, sizes, orients)
+        logger.info("boxes from masks in %s", masks)
+
+    gt_path = root / GT_FILE
+    gt = read_gt(gt_path, names) if gt_path.is_file() else None
+    return PhotoSet(root=root, paths=paths, names=names, boxes=boxes, gt=gt, sizes=sizes,
+                    orientations=orients)
+
+
+def load_crops(photo_set: PhotoSet, size: int, scale: float = 1.15) -> list[Crop]:
+    """Read every photo and cut its (size, size, 3) network crop (whole image without a box)."""
+    crops = []
+    for k, (p, n) in enumerate(zip(photo_set.paths, photo_set.names, strict=True)):
+        img = read_image(p)
+        box = photo_set.boxes[k] if photo_set.boxes is not None else None
+        crop, sq = make_crop(img, box, size, scale=scale, name=n)
+        crops.append(Crop(name=n, image=crop, box=sq, width=img.shape[1], height=img.shape[0]))
+    return crops
+
+
+def thumbnail(path: str | Path, max_side: int = 128) -> np.ndarray:
+    """A small (h, w, 3) uint8 preview of a photo (for plots)."""
+    img = Image.fromarray(read_image(path))
+    img.thumbnail((max_side, max_side))
+    return np.asarray(img)

@@ -1,0 +1,312 @@
+"""Read photos, find the object, cut the square crop the network sees, normalise.
+
+Conventions
+- Images are returned as they are *displayed*: the EXIF orientation tag is applied
+  (`ImageOps.exif_transpose`), so a portrait phone photo is portrait here.
+- Boxes are `(x1, y1, x2, y2)` in pixel-edge coordinates of the displayed image: the top-left
+  pixel covers [0, 1) x [0, 1); `x2`, `y2` are exclusive (a mask's box is `[xmin, ymin, xmax+1,
+  ymax+1]`), which is what RelPose++ / RayDiffusion ship in their `bboxes.json`.
+- Crop (the paper, Sec. 4): a square of side `max(w, h) * scale` (scale 1.15) centred on the box,
+  resized to the network size with Pillow's antialiased BICUBIC filter. Parts of the square outside
+  the photo are filled with **black**, like the reference implementation (PIL crop semantics).
+- Without a box or mask the **whole image** is used: a square of side `max(W, H)` centred on the
+  photo (no extra enlargement), i.e. the photo letter-boxed in black. `object_box_heuristic`
+  offers an optional border-contrast box, but the whole image is the robust default.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, ImageOps, UnidentifiedImageError
+from torch import Tensor
+
+from relpose_cli.errors import RelposeError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+MASK_THRESHOLD = 0.4  # fraction of full scale above which a mask pixel is foreground
+CROP_SCALE = 1.15  # the paper's box enlargement
+EXIF_ORIENTATION_TAG = 0x0112
+
+Box = tuple[float, float, float, float]
+
+
+@dataclass
+class Crop:
+    """One network input: the square crop and where it came from.
+
+    image: (S, S, 3) uint8 RGB; box: the square (x1, y1, x2, y2) in source pixels (may extend
+    past the photo); width, height: size of the displayed source photo.
+    """
+
+    name: str
+    image: np.ndarray
+    box: Box
+    width: int
+    height: int
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+
+def _open(path: str | Path) -> Image.Image:
+    path = Path(path)
+    if not path.is_file():
+        raise RelposeError(f"image not found: {path}")
+    try:
+        im = Image.open(path)
+        im.load()
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError,
+            ValueError) as e:
+        raise RelposeError(f"cannot read image {path}: not a readable JPEG/PNG ({e})") from None
+    return im
+
+
+def exif_orientation(im: Image.Image) -> int:
+    """The EXIF orientation tag (1..8; 1 = as stored) of an opened image."""
+    try:
+        value = int(im.getexif().get(EXIF_ORIENTATION_TAG, 1))
+    except Exception:  # malformed EXIF blocks must not stop us reading the pixels
+        return 1
+    return value if 1 <= value <= 8 else 1
+
+
+def image_info(path: str | Path) -> tuple[int, int, int]:
+    """(displayed width, displayed height, EXIF orientation) from the header only (cheap)."""
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            orient = exif_orientation(im)
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError,
+            ValueError) as e:
+        raise RelposeError(f"cannot read image {path}: not a readable JPEG/PNG ({e})") from None
+    if orient in (5, 6, 7, 8):
+        w, h = h, w
+    return w, h, orient
+
+
+def _to_rgb8(im: Image.Image) -> np.ndarray:
+    """Any Pillow mode -> (H, W, 3) uint8: alpha composited on white, 16-bit scaled to 8-bit."""
+    mode = im.mode
+    if mode == "P" or mode == "PA":
+        im = im.convert("RGBA")
+        mode = "RGBA"
+    if mode in ("I;16", "I;16B", "I;16L", "I;16N", "I", "F"):
+        a = np.asarray(im, dtype=np.float64)
+        top = 65535.0 if mode.startswith("I;16") or a.max() > 255 else 255.0
+        if mode == "F":
+            top = 1.0 if a.max() <= 1.0 else 255.0
+        g = np.clip(np.round(a / top * 255.0), 0, 255).astype(np.uint8)
+        return np.repeat(g[..., None], 3, axis=2)
+    if mode in ("RGBA", "LA", "La", "RGBa"):
+        rgba = im.convert("RGBA")
+        white = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
+        im = Image.alpha_composite(white, rgba)
+    if im.mode != "RGB":
+        im = im.convert("RGB")
+    return np.asarray(im, dtype=np.uint8).copy()
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read a JPEG/PNG as displayed (EXIF orientation applied) -> (H, W, 3) uint8 RGB.
+
+    RGBA / LA / palette-with-transparency are composited on white; greyscale becomes RGB;
+    16-bit images are scaled to 8 bits. Raises RelposeError naming the file if unreadable.
+    """
+    im = _open(path)
+    try:
+        im = ImageOps.exif_transpose(im)
+    except Exception:  # a broken EXIF block: keep the stored orientation
+        pass
+    return _to_rgb8(im)
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """Read a mask PNG as stored (no EXIF handling) -> (H, W) float in [0, 1].
+
+    Grey / 16-bit: value / full scale. RGB(A): the largest colour channel, unless the colour is
+    constant and only alpha varies (a cut-out), then alpha. Palette: index > 0 is foreground.
+    """
+    im = _open(path)
+    mode = im.mode
+    if mode == "L":
+        return np.asarray(im, dtype=np.float32) / 255.0
+    if mode == "1":
+        return np.asarray(im, dtype=np.float32)
+    if mode == "P":
+        return (np.asarray(im) > 0).astype(np.float32)
+    if mode.startswith("I;16") or mode == "I":
+        a = np.asarray(im, dtype=np.float64)
+        return a / (65535.0 if mode.startswith("I;16") or a.max() > 255 else 255.0)
+    if mode == "F":
+        a = np.asarray(im, dtype=np.float64)
+        return a if a.max() <= 1.0 else a / 255.0
+    if mode in ("RGBA", "LA"):
+        a = np.asarray(im.convert("RGBA"))
+        colour, alpha = a[..., :3].max(-1), a[..., 3]
+        if colour.min() == colour.max() and alpha.min() != alpha.max():
+            return alpha.astype(np.float32) / 255.0
+        return np.where(alpha > 0, colour, 0).astype(np.float32) / 255.0
+    return np.asarray(im.convert("RGB")).max(-1).astype(np.float32) / 255.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Boxes
+
+
+def orient_box(box: Sequence[float], orientation: int, raw_w: int, raw_h: int) -> Box:
+    """Map a box from stored-pixel coordinates to the displayed (EXIF-transposed) image.
+
+    raw_w, raw_h: the stored size. Mirrors Pillow's `exif_transpose` operations.
+    """
+    x1, y1, x2, y2 = (float(v) for v in box)
+    W, H = float(raw_w), float(raw_h)
+
+    def f(x: float, y: float) -> tuple[float, float]:
+        return {
+            1: (x, y),
+            2: (W - x, y),  # mirror left-right
+            3: (W - x, H - y),  # rotate 180
+            4: (x, H - y),  # mirror top-bottom
+            5: (y, x),  # transpose
+            6: (H - y, x),  # rotate 90 clockwise
+            7: (H - y, W - x),  # transverse
+            8: (y, W - x),  # rotate 90 counter-clockwise
+        }[orientation]
+
+    (a, b), (c, d) = f(x1, y1), f(x2, y2)
+    return (min(a, c), min(b, d), max(a, c), max(b, d))
+
+
+def mask_box(mask: np.ndarray, threshold: float = MASK_THRESHOLD) -> Box | None:
+    """Tight box `[xmin, ymin, xmax+1, ymax+1]` of mask (H, W) pixels above `threshold`; None if
+    the mask is empty."""
+    ys, xs = np.nonzero(mask > threshold)
+    if xs.size == 0:
+        return None
+    return (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+
+
+def check_box(box: Sequence[float], width: int, height: int, name: str = "image") -> Box:
+    """Validate a box against a (width, height) photo and clip it to the photo.
+
+    A tolerance of 1% of the longer side (+1 px) allows for rounding; anything further outside,
+    empty, inverted or non-finite is a RelposeError.
+    """
+    try:
+        vals = [float(v) for v in box]
+    except (TypeError, ValueError):
+        msg = f"box for {name} must be 4 numbers [x1, y1, x2, y2], got {box!r}"
+        raise RelposeError(msg) from None
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+        raise RelposeError(f"box for {name} must be 4 finite numbers [x1, y1, x2, y2]: {box!r}")
+    x1, y1, x2, y2 = vals
+    if x2 - x1 < 1 or y2 - y1 < 1:
+        raise RelposeError(f"box for {name} is empty or inverted: {vals} (need x1 < x2, y1 < y2)")
+    tol = 0.01 * max(width, height) + 1.0
+    if x1 < -tol or y1 < -tol or x2 > width + tol or y2 > height + tol:
+        raise RelposeError(
+            f"box {[round(v, 1) for v in vals]} for {name} lies outside the {width}x{height} image"
+        )
+    x1, y1 = max(x1, 0.0), max(y1, 0.0)
+    x2, y2 = min(x2, float(width)), min(y2, float(height))
+    if x2 - x1 < 1 or y2 - y1 < 1:
+        raise RelposeError(f"box for {name} does not overlap the {width}x{height} image")
+    return (x1, y1, x2, y2)
+
+
+def square_box(box: Sequence[float], scale: float = CROP_SCALE) -> Box:
+    """Square of side max(w, h) * scale centred on `box` (the paper's crop)."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+    half = max(x2 - x1, y2 - y1) * scale / 2
+    return (cx - half, cy - half, cx + half, cy + half)
+
+
+def whole_image_box(width: int, height: int) -> Box:
+    """Square of side max(W, H) centred on the photo (the fallback without box or mask)."""
+    half = max(width, height) / 2
+    return (width / 2 - half, height / 2 - half, width / 2 + half, height / 2 + half)
+
+
+def object_box_heuristic(image: np.ndarray, min_frac: float = 0.02) -> Box | None:
+    """Optional guess at the object's box: pixels whose colour differs from the photo border.
+
+    Takes the median border colour, marks pixels whose colour distance exceeds a threshold
+    (Otsu on the distance histogram), and returns the 2nd-98th percentile extent of those
+    pixels. Returns None when the result is implausible (too small, or near the whole photo),
+    so callers fall back to the whole image. Cheap (works on a <= 256 px thumbnail).
+    Not used by default: on the shared CO3D / RayDiffusion photos its IoU with the mask boxes
+    ranged 0-0.9 (often < 0.5), since real backgrounds are rarely uniform.
+    """
+    h, w = image.shape[:2]
+    step = max(1, int(math.ceil(max(h, w) / 256)))
+    small = image[::step, ::step].astype(np.float64)
+    border = np.concatenate([small[0], small[-1], small[:, 0], small[:, -1]], axis=0)
+    dist = np.linalg.norm(small - np.median(border, axis=0), axis=-1)
+    hist, edges = np.histogram(dist, bins=64)
+    p = hist / max(hist.sum(), 1)
+    omega, mu = np.cumsum(p), np.cumsum(p * edges[:-1])
+    between = (mu[-1] * omega - mu) ** 2 / np.maximum(omega * (1 - omega), 1e-12)
+    thr = edges[int(np.argmax(between))]
+    ys, xs = np.nonzero(dist > thr)
+    if xs.size < min_frac * dist.size:
+        return None
+    x1, x2 = np.percentile(xs, [2, 98]) * step
+    y1, y2 = np.percentile(ys, [2, 98]) * step
+    box = (float(x1), float(y1), float(min(x2 + step, w)), float(min(y2 + step, h)))
+    if (box[2] - box[0]) * (box[3] - box[1]) > 0.9 * w * h or box[2] - box[0] < 4:
+        return None
+    return box
+
+
+# ---------------------------------------------------------------------------------------------
+# Cropping and normalising
+
+
+def make_crop(
+    image: np.ndarray,
+    box: Sequence[float] | None,
+    size: int,
+    scale: float = CROP_SCALE,
+    name: str = "image",
+) -> tuple[np.ndarray, Box]:
+    """Cut the square network input around `box` -> ((size, size, 3) uint8, square box).
+
+    image: (H, W, 3) uint8. box None -> the whole image (square of side max(W, H), no `scale`).
+    Outside the photo the crop is black. Resampling: Pillow BICUBIC (antialiased when shrinking).
+    """
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise RelposeError(f"{name}: expected an (H, W, 3) uint8 image, got {image.shape}")
+    if size < 1:
+        raise RelposeError(f"crop size must be positive, got {size}")
+    h, w = image.shape[:2]
+    if box is None:
+        sq = whole_image_box(w, h)
+    else:
+        sq = square_box(check_box(box, w, h, name), scale)
+    ix1, iy1 = math.floor(sq[0]), math.floor(sq[1])
+    ix2, iy2 = math.ceil(sq[2]), math.ceil(sq[3])
+    region = Image.fromarray(image).crop((ix1, iy1, ix2, iy2))  # black outside the photo
+    sub = (sq[0] - ix1, sq[1] - iy1, sq[2] - ix1, sq[3] - iy1)
+    out = region.resize((size, size), Image.Resampling.BICUBIC, box=sub, reducing_gap=3.0)
+    return np.asarray(out, dtype=np.uint8).copy(), sq
+
+
+def to_tensor(crops: Sequence[np.ndarray]) -> Tensor:
+    """List of (S, S, 3) uint8 crops -> (N, 3, S, S) float32, ImageNet-normalised."""
+    if len(crops) == 0:
+        raise RelposeError("no images to convert")
+    arr = np.stack([np.asarray(c) for c in crops]).astype(np.float32) / 255.0
+    x = torch.from_numpy(arr).permute(0, 3, 1, 2).contiguous()
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
+    return (x - mean) / std

@@ -1,0 +1,171 @@
+"""cams.json: the package's own, versioned camera file (DESIGN.md "File formats").
+
+{
+  "format": "relpose.cameras/1",
+  "convention": "opencv world-to-camera: x_cam = R_cam_from_world @ X_world + t; ...",
+  "model": {"name": ..., "sha256": ...} | null,
+  "solver": {"method": ..., "iterations": ..., "samples": ..., "seed": ...} | null,
+  "images": [{"name", "width", "height", "R_cam_from_world" (3x3), "t" (3), "focal",
+              "confidence"}, ...]
+}
+Other meta entries are kept under "meta". Other tools read these keys: keep them stable.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relpose_cli.errors import RelposeError
+from relpose_cli.geometry.cameras import Cameras
+from relpose_cli.io import write_text_atomic
+
+FORMAT = "relpose.cameras/1"
+CONVENTION = (
+    "opencv world-to-camera: x_cam = R_cam_from_world @ X_world + t; camera +X right, +Y down, "
+    "+Z forward; pinhole, principal point at (width/2, height/2), focal in pixels"
+)
+_RESERVED = ("model", "solver")
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if hasattr(v, "detach"):
+        v = v.detach().cpu().numpy()
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def cameras_to_dict(cams: Cameras) -> dict[str, Any]:
+    """The cams.json document as a dict."""
+    images = []
+    for i, name in enumerate(cams.names):
+        images.append({
+            "name": name,
+            "width": int(cams.width[i]),
+            "height": int(cams.height[i]),
+            "R_cam_from_world": cams.R[i].tolist(),
+            "t": cams.t[i].tolist(),
+            "focal": float(cams.focal[i]),
+            "confidence": float(cams.confidence[i]),
+        })
+    meta = dict(cams.meta)
+    doc: dict[str, Any] = {
+        "format": FORMAT,
+        "convention": CONVENTION,
+        "model": _jsonable(meta.pop("model", None)),
+        "solver": _jsonable(meta.pop("solver", None)),
+    }
+    if meta:
+        doc["meta"] = _jsonable(meta)
+    doc["images"] = images
+    return doc
+
+
+def write_cameras(cams: Cameras, path: str | Path) -> Path:
+    """Write cams.json atomically; returns the path."""
+    text = json.dumps(cameras_to_dict(cams), indent=2, allow_nan=False)
+    return write_text_atomic(path, text + "\n")
+
+
+def _field(obj: dict[str, Any], key: str, where: str) -> Any:
+    if key not in obj:
+        raise RelposeError(f"{where}: missing field '{key}'")
+    return obj[key]
+
+
+def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise RelposeError(f"{where} must be numbers of shape {list(shape)}") from None
+    if a.shape != shape:
+        raise RelposeError(f"{where} must have shape {list(shape)}, got {list(a.shape)}")
+    if not np.all(np.isfinite(a)):
+        raise RelposeError(f"{where} contains non-finite numbers")
+    return a
+
+
+def _positive(value: Any, where: str, integer: bool = False) -> float:
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if ok and integer:
+        ok = float(value).is_integer()
+    if not ok or not math.isfinite(value) or value <= 0:
+        kind = "a positive integer" if integer else "a positive number"
+        raise RelposeError(f"{where} must be {kind}, got {value!r}")
+    return value
+
+
+def cameras_from_dict(doc: Any, source: str = "cams.json") -> Cameras:
+    """Validate a cams.json document and build Cameras; errors name the bad field."""
+    if not isinstance(doc, dict):
+        raise RelposeError(f"{source}: expected a JSON object")
+    fmt = _field(doc, "format", source)
+    if fmt != FORMAT:
+        raise RelposeError(f"{source}: field 'format' is {fmt!r}, expected {FORMAT!r}")
+    conv = _field(doc, "convention", source)
+    if not isinstance(conv, str) or not conv.lower().startswith("opencv"):
+        raise RelposeError(f"{source}: field 'convention' must describe the opencv convention")
+    images = _field(doc, "images", source)
+    if not isinstance(images, list) or not images:
+        raise RelposeError(f"{source}: field 'images' must be a non-empty list")
+    names, R, t, f, w, h, c = [], [], [], [], [], [], []
+    for k, im in enumerate(images):
+        where = f"{source}: images[{k}]"
+        if not isinstance(im, dict):
+            raise RelposeError(f"{where} must be an object")
+        name = _field(im, "name", where)
+        if not isinstance(name, str) or not name:
+            raise RelposeError(f"{where}.name must be a non-empty string")
+        if name in names:
+            raise RelposeError(f"{where}.name {name!r} appears twice")
+        where = f"{source}: images[{k}] ({name})"
+        Rk = _array(_field(im, "R_cam_from_world", where), (3, 3), f"{where}.R_cam_from_world")
+        if np.abs(Rk @ Rk.T - np.eye(3)).max() > 1e-5 or np.linalg.det(Rk) <= 0:
+            raise RelposeError(f"{where}.R_cam_from_world is not a rotation matrix")
+        conf = im.get("confidence", 1.0)
+        if (not isinstance(conf, int | float) or isinstance(conf, bool)
+                or not 0.0 <= conf <= 1.0):
+            raise RelposeError(f"{where}.confidence must be a number in [0, 1], got {conf!r}")
+        names.append(name)
+        R.append(Rk)
+        t.append(_array(_field(im, "t", where), (3,), f"{where}.t"))
+        f.append(_positive(_field(im, "focal", where), f"{where}.focal"))
+        w.append(int(_positive(_field(im, "width", where), f"{where}.width", integer=True)))
+        h.append(int(_positive(_field(im, "height", where), f"{where}.height", integer=True)))
+        c.append(float(conf))
+    meta: dict[str, Any] = {}
+    for key in _RESERVED:
+        if doc.get(key) is not None:
+            meta[key] = doc[key]
+    extra = doc.get("meta")
+    if isinstance(extra, dict):
+        meta.update(extra)
+    return Cameras(names, np.stack(R), np.stack(t), np.array(f), np.array(w), np.array(h),
+                   np.array(c), meta)
+
+
+def read_cameras(path: str | Path) -> Cameras:
+    """Read and validate cams.json. Raises RelposeError naming the file and the bad field."""
+    path = Path(path)
+    if not path.is_file():
+        raise RelposeError(f"cameras file not found: {path}")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RelposeError(f"{path} is not valid JSON: {e}") from None
+    return cameras_from_dict(doc, source=path.name)

@@ -1,0 +1,173 @@
+"""Images -> rotations: features, pairwise table, solver. What `relpose solve` and eval call.
+
+Default (fast) path: the table is computed coarse-to-fine (full HEALPix level 1, then the best
+cells refined to level 3), MST on the table, coordinate ascent whose discrete mode choices are
+made on the table and whose steps are scored by the MLP itself. faithful=True is the paper:
+a full level-3 table (36,864 rotations) for the MST, then 200 random-camera steps with 250,000
+uniform samples each, all scored by the MLP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from relpose_cli.errors import RelposeError
+from relpose_cli.inference.pairwise import ModelScorer, PairwiseTable, compute_table, encode_images
+from relpose_cli.inference.solvers import (
+    METHODS,
+    coordinate_ascent,
+    gradient_ascent,
+    mst,
+    register,
+    sequential,
+)
+from relpose_cli.inference.solvers.base import ProgressFn, camera_confidence, joint_score
+
+FAST_TABLE = {"level": 3, "coarse_level": 1, "top_cells": 32}
+FAITHFUL_TABLE = {"level": 3, "coarse_level": None, "top_cells": 0}
+
+
+@dataclass
+class SolveResult:
+    """rotations (N, 3, 3) float64 R_cam_from_world (R_0 = I), confidence (N,), score history."""
+
+    rotations: Tensor
+    confidence: Tensor
+    history: list[float]
+    table: PairwiseTable
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def _task(progress, description: str) -> ProgressFn | None:
+    """A (done, total) callback driving one task of a Rich Progress, or None."""
+    if progress is None:
+        return None
+    task = progress.add_task(description, total=None)
+
+    def update(done: int, total: int) -> None:
+        progress.update(task, completed=done, total=total)
+
+    return update
+
+
+def build_scorer(
+    model,
+    images: Tensor,
+    faithful: bool = False,
+    level: int | None = None,
+    coarse_level: int | None = -1,
+    top_cells: int | None = None,
+    progress=None,
+) -> ModelScorer:
+    """Features once per image, then the pairwise table; returns the model-backed scorer.
+
+    level / coarse_level / top_cells override the table settings (coarse_level None = full grid).
+    """
+    if images.ndim != 4 or images.shape[0] < 2:
+        raise RelposeError(f"need at least 2 images (N, 3, S, S), got shape {tuple(images.shape)}")
+    table_cfg = dict(FAITHFUL_TABLE if faithful else FAST_TABLE)
+    if level is not None:
+        table_cfg["level"] = level
+    if coarse_level != -1:
+        table_cfg["coarse_level"] = coarse_level
+    if top_cells is not None:
+        table_cfg["top_cells"] = top_cells
+    with torch.no_grad():
+        feats = encode_images(model, images, progress=_task(progress, "features"))
+        table = compute_table(model, feats, progress=_task(progress, "pairs"), **table_cfg)
+    return ModelScorer(model, feats, table)
+
+
+def estimate_rotations(
+    model,
+    images: Tensor,
+    method: str = "coordinate-ascent",
+    seed: int = 0,
+    iterations: int | None = None,
+    samples: int | None = None,
+    faithful: bool = False,
+    progress=None,
+    level: int | None = None,
+    coarse_level: int | None = -1,
+    top_cells: int | None = None,
+) -> SolveResult:
+    """Rotations of N images (N, 3, S, S) by `method` (one of METHODS).
+
+    iterations: coordinate-ascent steps (faithful, default 200) / max sweeps (fast, default 10) /
+    gradient-ascent Adam steps (default 200). samples: uniform candidates per step (faithful
+    default 250,000; fast default 0). progress: a Rich Progress (tasks features, pairs,
+    iterations) or None.
+    """
+    if method not in METHODS:
+        raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress)
+    gen = torch.Generator().manual_seed(seed)
+    if method == "sequential":
+        res = sequential(scorer)
+    elif method == "mst":
+        res = mst(scorer)
+    elif method == "coordinate-ascent":
+        init = mst(scorer).rotations
+        res = coordinate_ascent(
+            scorer, init, gen, faithful=faithful, iterations=iterations, samples=samples,
+            progress=_task(progress, "iterations"),
+        )
+    else:
+        init = mst(scorer).rotations
+        res = gradient_ascent(
+            scorer, init, iterations=200 if iterations is None else iterations,
+            progress=_task(progress, "iterations"),
+        )
+    settings = {
+        "method": method,
+        "faithful": faithful,
+        "seed": seed,
+        "iterations": iterations,
+        "samples": samples,
+        "evaluations": scorer.table.evaluations + scorer.evaluations,
+        "grid_level": _level_of(scorer.table.grid.shape[0]),
+    }
+    return SolveResult(res.rotations, res.confidence, res.history, scorer.table, settings)
+
+
+def _level_of(size: int) -> int | None:
+    for lv in range(6):
+        if 72 * 8**lv == size:
+            return lv
+    return None
+
+
+def register_rotations(
+    model,
+    images: Tensor,
+    fixed: dict[int, Tensor],
+    seed: int = 0,
+    samples: int = 2000,
+    progress=None,
+) -> SolveResult:
+    """Add cameras for the images not in `fixed` (index -> (3, 3) R_cam_from_world), old kept."""
+    scorer = build_scorer(model, images, progress=progress)
+    new = [k for k in range(images.shape[0]) if k not in fixed]
+    if not new:
+        raise RelposeError("no new images to register: every image already has a camera")
+    gen = torch.Generator().manual_seed(seed)
+    R = register(scorer, fixed, new, gen, samples=samples)
+    with torch.no_grad():
+        history = [float(joint_score(scorer, R))]
+    settings = {"method": "register", "seed": seed, "samples": samples, "new": new}
+    return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)
+
+
+def pairwise_accuracy(
+    R_pred: Tensor | np.ndarray, R_gt: Tensor | np.ndarray, thresholds=(15.0, 30.0)
+) -> dict[float, float]:
+    """Acc@threshold (fraction) of all ordered pairs' relative rotation errors (gauge-free)."""
+    from relpose_cli.eval.metrics import accuracy, relative_rotation_errors
+
+    errors = relative_rotation_errors(R_pred, R_gt)
+    return {t: accuracy(errors, t) for t in thresholds}

@@ -1,0 +1,5 @@
+"""Package logger: library code logs, the CLI decides what reaches the terminal."""
+
+import logging
+
+logger = logging.getLogger("relpose")

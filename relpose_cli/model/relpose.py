@@ -1,0 +1,101 @@
+"""The RelPose energy model f(R, I1, I2): backbone features, pair encoder, energy head."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from relpose_cli.config import ModelConfig
+from relpose_cli.model.backbone import build_backbone
+from relpose_cli.model.energy import EnergyHead
+
+# diag(-1, -1, 1): PyTorch3D camera axes <-> OpenCV camera axes.
+_FLIP = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
+
+
+def opencv_to_official_rotation(R_2_from_1: Tensor) -> Tensor:
+    """OpenCV R_2_from_1 = R2 R1ᵀ -> the official network's input R1ᵀR2 of raw CO3D rotations.
+
+    CO3D stores row-vector PyTorch3D rotations with R_cv = F Rᵀ, so R = R_cvᵀ F and
+    R1ᵀR2 = F R1_cv R2_cvᵀ F = F (R_2_from_1)ᵀ F.
+    """
+    flip = _FLIP.to(R_2_from_1)
+    return flip @ R_2_from_1.transpose(-1, -2) @ flip
+
+
+class RelPoseModel(nn.Module):
+    """Energy-based pairwise relative-rotation model.
+
+    `encode` gives one feature vector per image; `energies` scores candidate relative rotations
+    R_j_from_i (OpenCV, R_j @ R_i.T) for pairs of those features.
+    """
+
+    def __init__(self, config: ModelConfig, pretrained_backbone: bool = True) -> None:
+        super().__init__()
+        self.config = config
+        self.image_size = config.image_size
+        self.backbone = build_backbone(config.backbone, pretrained_backbone, config.trainable_from)
+        c = self.backbone.out_channels
+        self.map_size = _map_size(config)
+        if config.pair_encoder == "corr":
+            self.reduce = nn.Conv2d(c, config.spatial_channels, 1)
+            self.global_norm = nn.LayerNorm(c)
+            pair_dim = 2 * c + self.map_size**4
+        elif config.pair_encoder == "concat":
+            pair_dim = 2 * c
+        else:
+            raise ValueError(f"unknown pair encoder {config.pair_encoder!r}")
+        self.head = EnergyHead(pair_dim, config.hidden, config.num_bases, config.head_layout)
+
+    # -- images -> features ------------------------------------------------------------------
+    def features_from_map(self, fmap: Tensor) -> Tensor:
+        """Backbone map (N, C, h, w) -> flat per-image features (N, D)."""
+        pooled = fmap.mean((-2, -1))
+        if self.config.pair_encoder == "concat":
+            return pooled
+        spatial = F.normalize(self.reduce(fmap).flatten(2), dim=1)  # (N, c', h·w), unit columns
+        return torch.cat([self.global_norm(pooled), spatial.flatten(1)], -1)
+
+    def encode(self, images: Tensor) -> Tensor:
+        """(N, 3, S, S) ImageNet-normalised images -> (N, D) features."""
+        return self.features_from_map(self.backbone(images))
+
+    # -- pairs -> energies -------------------------------------------------------------------
+    def pair_embedding(self, feat_i: Tensor, feat_j: Tensor) -> Tensor:
+        """(P, D) features of images i and j -> (P, hidden) first-layer pair half."""
+        if self.config.pair_encoder == "concat":
+            return self.head.embed_feature(torch.cat([feat_i, feat_j], -1))
+        c = self.backbone.out_channels
+        hw = self.map_size**2
+        gi, si = feat_i[:, :c], feat_i[:, c:].reshape(len(feat_i), -1, hw)
+        gj, sj = feat_j[:, :c], feat_j[:, c:].reshape(len(feat_j), -1, hw)
+        corr = torch.einsum("pcm,pcn->pmn", si, sj).flatten(1)  # (P, hw·hw) cosine similarities
+        return self.head.embed_feature(torch.cat([gi, gj, corr], -1))
+
+    def query_embedding(self, R_j_from_i: Tensor) -> Tensor:
+        """Candidate rotations (..., 3, 3), OpenCV -> (..., hidden) first-layer rotation half."""
+        if self.config.rotation_input == "pytorch3d-row":
+            R_j_from_i = opencv_to_official_rotation(R_j_from_i)
+        return self.head.query_embedding(R_j_from_i)
+
+    def energies(self, feat_i: Tensor, feat_j: Tensor, R_j_from_i: Tensor) -> Tensor:
+        """Features (P, D) x2 and rotations (Q, 3, 3) or (P, Q, 3, 3) -> energies (P, Q)."""
+        return self.head(self.pair_embedding(feat_i, feat_j), self.query_embedding(R_j_from_i))
+
+    def forward(self, images_i: Tensor, images_j: Tensor, R_j_from_i: Tensor) -> Tensor:
+        """Images (P, 3, S, S) x2, rotations (Q | P×Q, 3, 3) -> energies (P, Q)."""
+        return self.energies(self.encode(images_i), self.encode(images_j), R_j_from_i)
+
+
+def _map_size(config: ModelConfig) -> int:
+    if config.backbone == "resnet50-aa":
+        return 1
+    return -(-config.image_size // 32)
+
+
+def tiny_model(image_size: int = 32, seed: int = 0) -> RelPoseModel:
+    """A randomly initialised model without pretrained weights, for fast tests."""
+    torch.manual_seed(seed)
+    cfg = ModelConfig(image_size=image_size, spatial_channels=8, hidden=32)
+    return RelPoseModel(cfg, pretrained_backbone=False).eval()

@@ -1,0 +1,255 @@
+"""Training loop: fine-tune the backbone's tail and the energy head by NLL over SO(3) grids.
+
+CPU efficiency comes from three things, each measured (see MODEL_CARD.md): the frozen trunk's
+activations are computed once per image (`cache_trunk`); every step uses all ordered pairs of
+several views of a few sequences, so each image feature serves V-1 pairs; and the softmax runs
+over a random subset of the rigidly rotated equivolumetric grid, growing as training proceeds.
+Runs under `torchrun` (DDP, gloo on CPU / nccl on GPU) when the process group env is set.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+
+from relpose_cli.geometry.rotations import geodesic_distance
+from relpose_cli.geometry.so3_grid import healpix_grid
+from relpose_cli.log import logger
+from relpose_cli.model.relpose import RelPoseModel
+from relpose_cli.model.weights import read_checkpoint, save_checkpoint
+from relpose_cli.train.data import SequenceBank, to_network_input
+from relpose_cli.train.loss import candidate_rotations, nll_loss
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 20000
+    batch_sequences: int = 8
+    views: int = 5
+    candidates: int = 256
+    candidates_final: int = 2048
+    final_fraction: float = 0.3  # last share of the steps uses `candidates_final`
+    lr: float = 3e-4
+    backbone_lr_scale: float = 0.1
+    weight_decay: float = 1e-4
+    warmup: int = 200
+    val_every: int = 500
+    val_pairs: int = 200
+    ckpt_every: int = 250
+    time_limit_min: float = 0.0  # 0 = no limit
+    seed: int = 0
+
+
+class TrainStep(nn.Module):
+    """One loss evaluation as a module, so DDP can wrap it."""
+
+    def __init__(self, model: RelPoseModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, trunk_acts: Tensor, R: Tensor, seq_views: int, candidates: int,
+                grid: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        m = self.model
+        feats = m.features_from_map(m.backbone.tail(trunk_acts.float()))  # (B·V, D)
+        B = feats.shape[0] // seq_views
+        idx = torch.arange(B * seq_views).view(B, seq_views)
+        ii, jj = torch.meshgrid(torch.arange(seq_views), torch.arange(seq_views), indexing="ij")
+        off = ii != jj
+        gi = idx[:, ii[off]].reshape(-1)
+        gj = idx[:, jj[off]].reshape(-1)
+        R_rel = R[gj] @ R[gi].transpose(-1, -2)  # R_j_from_i
+        cands = candidate_rotations(R_rel, grid, candidates, generator)
+        energies = m.energies(feats[gi], feats[gj], cands)
+        return nll_loss(energies), energies.detach()
+
+
+def _rank_world() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed() -> bool:
+    """Join the torchrun process group when its environment is set (gloo on CPU, nccl on GPU)."""
+    if "RANK" in os.environ and "WORLD_SIZE" in os.environ and not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend)
+        return True
+    return False
+
+
+@torch.no_grad()
+def evaluate_pairs(model: RelPoseModel, bank: SequenceBank, n_pairs: int, grid: Tensor,
+                   seed: int = 0) -> dict:
+    """Top-1 accuracy of pairwise argmax over `grid` on random view pairs of `bank`."""
+    model.eval()
+    g = torch.Generator().manual_seed(seed)
+    S = bank.num_sequences
+    pairs = []
+    for _ in range(n_pairs):
+        s = int(torch.randint(S, (1,), generator=g))
+        views = bank.views_of(s)
+        a, b = views[torch.randperm(len(views), generator=g)[:2]]
+        pairs.append((int(a), int(b)))
+    ids = torch.tensor(sorted({v for p in pairs for v in p}))
+    where = {int(v): k for k, v in enumerate(ids)}
+    if bank.trunk is not None:
+        feats = model.features_from_map(model.backbone.tail(bank.trunk[ids].float()))
+    else:
+        feats = model.encode(to_network_input(bank.images[ids], model.image_size))
+    q = model.query_embedding(grid)
+    errs, nll = [], []
+    for a, b in pairs:
+        fa, fb = feats[where[a]][None], feats[where[b]][None]
+        e = model.head(model.pair_embedding(fa, fb), q)[0]
+        R_rel = bank.R[b] @ bank.R[a].T
+        best = grid[e.argmax()]
+        errs.append(float(geodesic_distance(best, R_rel)) * 180 / math.pi)
+        gt_index = int((grid.reshape(-1, 9) @ R_rel.reshape(9)).argmax())
+        nll.append(float(-torch.log_softmax(e, 0)[gt_index]))
+    errs_t = torch.tensor(errs)
+    return {
+        "acc15": float((errs_t < 15).float().mean()),
+        "acc30": float((errs_t < 30).float().mean()),
+        "median_err": float(errs_t.median()),
+        "nll": sum(nll) / len(nll),
+    }
+
+
+def _progress(step: int, elapsed_s: float, cfg: TrainConfig) -> float:
+    """Share of the run done: by steps, or by wall time when a time limit ends the run first."""
+    done = step / max(1, cfg.steps)
+    if cfg.time_limit_min:
+        done = max(done, elapsed_s / (cfg.time_limit_min * 60))
+    return min(1.0, done)
+
+
+def _schedule_lr(step: int, done: float, cfg: TrainConfig) -> float:
+    """Linear warm-up, then cosine decay to 5% over the run's progress."""
+    if step < cfg.warmup:
+        return (step + 1) / cfg.warmup
+    return 0.5 * (1 + math.cos(math.pi * done)) * 0.95 + 0.05
+
+
+def train(model: RelPoseModel, train_bank: SequenceBank, val_bank: SequenceBank | None,
+          out_dir: str | Path, cfg: TrainConfig, resume: str | Path | None = None,
+          meta: dict | None = None, progress=None) -> Path:
+    """Train `model` in place; write `last.pt`, `best.pt`, `log.csv` under `out_dir`."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rank, world = _rank_world()
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
+    grid = healpix_grid(3)
+    eval_grid = healpix_grid(3)
+
+    for p in model.parameters():
+        p.requires_grad_(False)
+    tail = model.backbone.tail_parameters()
+    head = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
+    for p in tail + head:
+        p.requires_grad_(True)
+    opt = torch.optim.AdamW(
+        [{"params": tail, "lr": cfg.lr * cfg.backbone_lr_scale}, {"params": head, "lr": cfg.lr}],
+        weight_decay=cfg.weight_decay,
+    )
+    base_lrs = [grp["lr"] for grp in opt.param_groups]
+    step, best, elapsed0 = 0, -1.0, 0.0
+    if resume:
+        ck = read_checkpoint(resume)
+        model.load_state_dict({k: v.float() for k, v in ck["state_dict"].items()})
+        extra = ck.get("extra", {})
+        if "optimizer" in extra:
+            opt.load_state_dict(extra["optimizer"])
+        step = int(extra.get("step", 0))
+        best = float(extra.get("best", -1.0))
+        elapsed0 = float(extra.get("elapsed", 0.0))
+        logger.info("resumed from %s at step %d", resume, step)
+
+    runner: nn.Module = TrainStep(model)
+    if world > 1:
+        runner = nn.parallel.DistributedDataParallel(runner)
+    log_path = out / "log.csv"
+    new_log = not log_path.exists() or not resume
+    fields = ["step", "elapsed_s", "loss", "candidates", "lr", "pairs_per_s",
+              "val_acc15", "val_acc30", "val_median_err", "val_nll"]
+    logf = open(log_path, "w" if new_log else "a", newline="")
+    writer = csv.DictWriter(logf, fieldnames=fields)
+    if new_log:
+        writer.writeheader()
+    t_start = time.time()
+    S = train_bank.num_sequences
+    views_per_seq = int((train_bank.seq == 0).sum())
+    V = min(cfg.views, views_per_seq)
+    task = progress.add_task("training", total=cfg.steps, completed=step) if progress and rank == 0 else None
+    run_meta = dict(meta or {}, train_config=asdict(cfg), world_size=world)
+    ema_loss, t_last, pairs_done = None, time.time(), 0
+
+    def checkpoint(name: str) -> None:
+        if rank == 0:
+            save_checkpoint(model, out / name, meta=dict(run_meta, steps=step),
+                            extra={"optimizer": opt.state_dict(), "step": step, "best": best,
+                                   "elapsed": elapsed0 + time.time() - t_start})
+
+    while step < cfg.steps:
+        if cfg.time_limit_min and (elapsed0 + time.time() - t_start) > cfg.time_limit_min * 60:
+            logger.info("time limit reached at step %d", step)
+            break
+        model.train()
+        model.backbone.eval()  # frozen BatchNorm statistics: batches are small and correlated
+        done = _progress(step, elapsed0 + time.time() - t_start, cfg)
+        k = cfg.candidates_final if done >= 1 - cfg.final_fraction else cfg.candidates
+        scale = _schedule_lr(step, done, cfg)
+        for grp, lr in zip(opt.param_groups, base_lrs, strict=True):
+            grp["lr"] = lr * scale
+        seqs = torch.randint(S, (cfg.batch_sequences,), generator=gen)
+        rows = []
+        for s in seqs.tolist():
+            v = train_bank.views_of(s)
+            rows.append(v[torch.randperm(len(v), generator=gen)[:V]])
+        rows = torch.cat(rows)
+        loss, _ = runner(train_bank.trunk[rows], train_bank.R[rows], V, k, grid, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(tail + head, 5.0)
+        opt.step()
+        step += 1
+        pairs_done += cfg.batch_sequences * V * (V - 1)
+        loss_value = float(loss.detach())
+        ema_loss = loss_value if ema_loss is None else 0.98 * ema_loss + 0.02 * loss_value
+        if task is not None:
+            progress.update(task, completed=step, description=f"training (loss {ema_loss:.3f}, K={k})")
+        row = None
+        if step % 50 == 0 and rank == 0:
+            now = time.time()
+            row = {"step": step, "elapsed_s": round(elapsed0 + now - t_start, 1),
+                   "loss": round(ema_loss, 4), "candidates": k, "lr": opt.param_groups[1]["lr"],
+                   "pairs_per_s": round(pairs_done * world / (now - t_last), 1)}
+            t_last, pairs_done = now, 0
+        if val_bank is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
+            metrics = evaluate_pairs(model, val_bank, cfg.val_pairs, eval_grid, seed=1)
+            row = row or {"step": step, "elapsed_s": round(elapsed0 + time.time() - t_start, 1),
+                          "loss": round(ema_loss, 4), "candidates": k}
+            row.update({f"val_{key}": round(v, 4) for key, v in metrics.items()})
+            logger.info("step %d: %s", step, metrics)
+            if metrics["acc30"] + metrics["acc15"] > best:
+                best = metrics["acc30"] + metrics["acc15"]
+                checkpoint("best.pt")
+        if row is not None:
+            writer.writerow(row)
+            logf.flush()
+        if step % cfg.ckpt_every == 0:
+            checkpoint("last.pt")
+    checkpoint("last.pt")
+    logf.close()
+    if world > 1:
+        dist.barrier()
+    return out / "last.pt"
