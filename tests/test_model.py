@@ -50,8 +50,11 @@ def test_corrupt_and_mismatched_checkpoints_are_clear_errors(tmp_path):
     with pytest.raises(RelposeError, match="not found"):
         load_model(tmp_path / "missing.pt")
     model = tiny_model()
-    data = {"format": "relpose.checkpoint/1", "config": model.config.to_dict(),
-            "state_dict": {k: v for k, v in model.state_dict().items() if "layers.5" not in k}}
+    data = {
+        "format": "relpose.checkpoint/1",
+        "config": model.config.to_dict(),
+        "state_dict": {k: v for k, v in model.state_dict().items() if "layers.5" not in k},
+    }
     torch.save(data, tmp_path / "partial.pt")
     with pytest.raises(RelposeError, match="missing keys"):
         load_model(tmp_path / "partial.pt")
@@ -70,7 +73,8 @@ def test_official_rotation_conversion_matches_co3d_row_convention():
     assert torch.allclose(opencv_to_official_rotation(R_2_from_1), expected, atol=1e-12)
     # sanity: a camera turned about the optical axis only -> identical in both conventions' angle
     assert math.isclose(
-        float(torch.linalg.matrix_norm(opencv_to_official_rotation(torch.eye(3)) - torch.eye(3))), 0.0
+        float(torch.linalg.matrix_norm(opencv_to_official_rotation(torch.eye(3)) - torch.eye(3))),
+        0.0,
     )
 
 

@@ -33,14 +33,17 @@ def test_quaternion_matches_scipy(R):
 def test_axis_angle_matches_scipy(R):
     v = rot.matrix_to_axis_angle(R).numpy()
     np.testing.assert_allclose(v, Rotation.from_matrix(R.numpy()).as_rotvec(), atol=1e-10)
-    np.testing.assert_allclose(rot.axis_angle_to_matrix(torch.from_numpy(v)).numpy(), R.numpy(),
-                               atol=1e-10)
+    np.testing.assert_allclose(
+        rot.axis_angle_to_matrix(torch.from_numpy(v)).numpy(), R.numpy(), atol=1e-10
+    )
 
 
 def test_near_identity_and_half_turn():
     small = torch.tensor([[1e-10, 0.0, 0.0], [0.0, math.pi, 0.0]], dtype=torch.float64)
     M = rot.axis_angle_to_matrix(small)
-    np.testing.assert_allclose(M.numpy(), Rotation.from_rotvec(small.numpy()).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(
+        M.numpy(), Rotation.from_rotvec(small.numpy()).as_matrix(), atol=1e-12
+    )
     assert torch.allclose(rot.rotation_angle(M), torch.tensor([1e-10, math.pi], dtype=M.dtype))
 
 
@@ -53,7 +56,9 @@ def test_6d_roundtrip_and_batch_shapes(R):
 
 def test_geodesic_distance_matches_scipy(R):
     d = rot.geodesic_distance(R[:-1], R[1:]).numpy()
-    ref = (Rotation.from_matrix(R[:-1].numpy()).inv() * Rotation.from_matrix(R[1:].numpy())).magnitude()
+    ref = (
+        Rotation.from_matrix(R[:-1].numpy()).inv() * Rotation.from_matrix(R[1:].numpy())
+    ).magnitude()
     np.testing.assert_allclose(d, ref, atol=1e-10)
 
 

@@ -28,7 +28,9 @@ def test_healpix_sizes(level, size):
 
 def test_healpix_is_rotations_and_uniform():
     g = healpix_grid(2).double()
-    assert torch.allclose(g @ g.transpose(-1, -2), torch.eye(3, dtype=g.dtype).expand_as(g), atol=1e-6)
+    assert torch.allclose(
+        g @ g.transpose(-1, -2), torch.eye(3, dtype=g.dtype).expand_as(g), atol=1e-6
+    )
     spread = _nn_spread(g)
     random_spread = _nn_spread(random_rotations(len(g), torch.Generator().manual_seed(0)))
     assert spread < 0.15 < random_spread

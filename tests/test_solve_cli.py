@@ -58,6 +58,7 @@ def test_solve_writes_all_outputs(tmp_path, weights):
     assert doc["images"][1]["t"] == [0.0, 0.0, 2.5]
     assert all(0.0 <= im["confidence"] <= 1.0 for im in doc["images"])
     assert doc["solver"]["method"] == "coordinate-ascent"
+    assert doc["solver"]["geometry"] == "auto"  # the default; noise images give no factors
     assert doc["model"]["name"] == "tiny.pt" and len(doc["model"]["sha256"]) == 64
     assert (tmp_path / "colmap" / "images.txt").is_file()
     assert (tmp_path / "cams.ply").is_file()

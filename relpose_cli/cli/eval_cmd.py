@@ -120,8 +120,8 @@ def write_outputs(result: dict[str, Any], out: Path | None, csv: Path | None,
 
 def _load_models(methods: tuple[str, ...], weights: Path | None, regression_weights: Path | None):
     model = regression = None
-    if any(m in ev.PIPELINE_METHODS or m.endswith("-faithful") or m == "novel-view"
-           for m in methods):
+    if any(m in ev.PIPELINE_METHODS or m.endswith("-faithful") or m in ("novel-view", "hybrid")
+           for m in methods):  # geometry-only needs no network
         from relpose_cli.model.weights import load_model
 
         model = load_model(weights)

@@ -48,12 +48,28 @@ def command(
     image1: Annotated[Path, typer.Argument(help="First photo.")],
     image2: Annotated[Path, typer.Argument(help="Second photo.")],
     samples: Annotated[int, typer.Option(help="Uniform random rotations to evaluate.")] = 50000,
-    grid: Annotated[int | None, typer.Option(help="Use the HEALPix grid of this level instead of samples (3 = 36,864).")] = None,
-    weights: Annotated[Path | None, typer.Option(help="Checkpoint (ours or official RelPose); default: bundled.")] = None,
-    json_out: Annotated[Path | None, typer.Option("--json", help="Write modes, entropy (and --rotations scores) here.")] = None,
-    plot: Annotated[Path | None, typer.Option(help="Write the paper-style distribution plot (PNG).")] = None,
-    gt: Annotated[Path | None, typer.Option(help="Ground-truth R_2_from_1 (.npy or JSON 3x3) drawn as an open circle.")] = None,
-    rotations: Annotated[Path | None, typer.Option(help="Score these rotations (Q,3,3) R_2_from_1 (.npy); results go to --json.")] = None,
+    grid: Annotated[
+        int | None,
+        typer.Option(help="Use the HEALPix grid of this level instead of samples (3 = 36,864)."),
+    ] = None,
+    weights: Annotated[
+        Path | None, typer.Option(help="Checkpoint (ours or official RelPose); default: bundled.")
+    ] = None,
+    json_out: Annotated[
+        Path | None,
+        typer.Option("--json", help="Write modes, entropy (and --rotations scores) here."),
+    ] = None,
+    plot: Annotated[
+        Path | None, typer.Option(help="Write the paper-style distribution plot (PNG).")
+    ] = None,
+    gt: Annotated[
+        Path | None,
+        typer.Option(help="Ground-truth R_2_from_1 (.npy or JSON 3x3) drawn as an open circle."),
+    ] = None,
+    rotations: Annotated[
+        Path | None,
+        typer.Option(help="Score these rotations (Q,3,3) R_2_from_1 (.npy); results go to --json."),
+    ] = None,
     top: Annotated[int, typer.Option(help="Modes to list.")] = 5,
     nms: Annotated[float, typer.Option(help="Non-maximum suppression radius in degrees.")] = 15.0,
     seed: Annotated[int, typer.Option(help="Seed of the random rotations.")] = 0,
@@ -88,7 +104,9 @@ def command(
     dist = pair_distribution(model, feats[0], feats[1], rots)
     modes = find_modes(dist, nms, top)
 
-    table = Table(title=f"P(R_2_from_1 | {image1.name}, {image2.name})  entropy {dist.entropy:.2f} nats")
+    table = Table(
+        title=f"P(R_2_from_1 | {image1.name}, {image2.name})  entropy {dist.entropy:.2f} nats"
+    )
     for col in ("mode", "probability", "yaw°", "pitch°", "roll°", "angle°", "axis"):
         table.add_column(col, justify="right")
     out_modes = []
@@ -97,15 +115,33 @@ def command(
         aa = matrix_to_axis_angle(m.rotation.double())
         angle = float(aa.norm())
         axis = (aa / angle).tolist() if angle > 1e-9 else [0.0, 0.0, 1.0]
-        table.add_row(str(k + 1), f"{m.probability:.3f}", *(f"{v:.1f}" for v in ypr),
-                      f"{math.degrees(angle):.1f}", "(" + ", ".join(f"{v:.2f}" for v in axis) + ")")
-        out_modes.append({"R_2_from_1": m.rotation.double().tolist(), "probability": m.probability,
-                          "angle_deg": math.degrees(angle), "axis": axis, "yaw_pitch_roll_deg": ypr})
+        table.add_row(
+            str(k + 1),
+            f"{m.probability:.3f}",
+            *(f"{v:.1f}" for v in ypr),
+            f"{math.degrees(angle):.1f}",
+            "(" + ", ".join(f"{v:.2f}" for v in axis) + ")",
+        )
+        out_modes.append(
+            {
+                "R_2_from_1": m.rotation.double().tolist(),
+                "probability": m.probability,
+                "angle_deg": math.degrees(angle),
+                "axis": axis,
+                "yaw_pitch_roll_deg": ypr,
+            }
+        )
     console.print(table)
 
-    result = {"image1": str(image1), "image2": str(image2), "convention": "R_2_from_1, OpenCV",
-              "samples": len(rots), "modes": out_modes, "entropy": dist.entropy,
-              "probability_sum": float(dist.probs.sum())}
+    result = {
+        "image1": str(image1),
+        "image2": str(image2),
+        "convention": "R_2_from_1, OpenCV",
+        "samples": len(rots),
+        "modes": out_modes,
+        "entropy": dist.entropy,
+        "probability_sum": float(dist.probs.sum()),
+    }
     if query is not None:
         with torch.no_grad():
             pair = model.pair_embedding(feats[:1], feats[1:])
@@ -116,5 +152,11 @@ def command(
     if json_out:
         write_text_atomic(json_out, json.dumps(result, indent=2))
     if plot:
-        plot_distribution(rots, dist.probs, plot, gt=gt_R, images=(crops[0], crops[1]),
-                          title=f"{image1.name} → {image2.name}")
+        plot_distribution(
+            rots,
+            dist.probs,
+            plot,
+            gt=gt_R,
+            images=(crops[0], crops[1]),
+            title=f"{image1.name} → {image2.name}",
+        )

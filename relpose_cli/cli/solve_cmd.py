@@ -15,6 +15,8 @@ from relpose_cli.cli.common import console, handle_errors, progress
 from relpose_cli.errors import RelposeError
 from relpose_cli.inference.solvers import METHODS
 
+GEOMETRY_CROP = 32  # crop size under --geometry only (no network looks at the crops)
+
 
 def _check_parent(path: Path | None, what: str) -> None:
     """Fail before the long computation when an output cannot be written."""
@@ -28,7 +30,13 @@ def _check_parent(path: Path | None, what: str) -> None:
 
 
 def _validate(method: str, iterations: int | None, samples: int | None, distance: float,
-              focal: float | None, grid_level: int, coarse_level: int | None) -> None:
+              focal: float | None, grid_level: int, coarse_level: int | None,
+              geometry: str = "off", geometry_weight: float = 1.0) -> None:
+    from relpose_cli.inference.geometry import check_mode
+
+    check_mode(geometry)
+    if not (geometry_weight >= 0 and math.isfinite(geometry_weight)):
+        raise RelposeError(f"--geometry-weight must be non-negative, got {geometry_weight}")
     if method not in METHODS:
         raise RelposeError(f"unknown --method {method!r}; choose one of {', '.join(METHODS)}")
     if iterations is not None and iterations < 1:
@@ -43,6 +51,57 @@ def _validate(method: str, iterations: int | None, samples: int | None, distance
         raise RelposeError(f"--grid-level must be 1..4, got {grid_level}")
     if coarse_level is not None and not 0 <= coarse_level <= grid_level:
         raise RelposeError(f"--coarse-level must be 0..{grid_level}, got {coarse_level}")
+
+
+def _exif_focal(path: Path, width: int, height: int) -> float | None:
+    """Focal length in pixels from the photo's EXIF 35 mm equivalent, else None."""
+    from PIL import Image
+
+    from relpose_cli.inference.geometry import focal_from_exif
+
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif()
+            tags = dict(exif)
+            tags.update(exif.get_ifd(0x8769))  # the Exif IFD holds FocalLengthIn35mmFilm
+    except Exception:  # unreadable or malformed EXIF: fall back to the default field of view
+        return None
+    return focal_from_exif(tags, width, height)
+
+
+def _intrinsics(photo_set, crops, focal: float | None) -> tuple[list[np.ndarray], list[str]]:
+    """Per-image K (3, 3) for the two-view geometry, and where each focal came from.
+
+    --focal if given, else the EXIF 35 mm-equivalent focal, else the default field of view
+    (relpose_cli.geometry.cameras.DEFAULT_FOV_DEG across the long side); principal point at the
+    image centre. Sizes are those of the displayed (EXIF-rotated) photos.
+    """
+    from relpose_cli.inference.geometry import default_intrinsics
+
+    Ks, sources = [], []
+    for path, crop in zip(photo_set.paths, crops, strict=True):
+        f, source = focal, "option"
+        if f is None:
+            f, source = _exif_focal(path, crop.width, crop.height), "exif"
+        if f is None:
+            source = "default"
+        Ks.append(default_intrinsics(crop.width, crop.height, f))
+        sources.append(source)
+    return Ks, sources
+
+
+def _geometry_factors(photo_set, crops, focal: float | None, bar) -> tuple[dict, dict]:
+    """Two-view factors from the full photos, the square crop boxes and per-image Ks.
+
+    Returns the factors and a summary for the solver settings (focal sources).
+    """
+    from relpose_cli.data.images import read_image
+    from relpose_cli.inference.pipeline import estimate_geometry_factors
+
+    Ks, sources = _intrinsics(photo_set, crops, focal)
+    full = [read_image(p) for p in photo_set.paths]
+    factors = estimate_geometry_factors(full, [c.box for c in crops], Ks, progress=bar)
+    return factors, {s: sources.count(s) for s in sorted(set(sources))}
 
 
 def _gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
@@ -121,6 +180,15 @@ def command(
         typer.Option(help="Full table only at this level, refined to --grid-level around the "
                      "best cells (default 1; faithful: full grid)."),
     ] = None,
+    geometry: Annotated[
+        str,
+        typer.Option(help="Two-view SIFT geometry: auto = added to the learned energies where a "
+                     "pair has a trustworthy estimate, then refined; off = learned only; "
+                     "only = geometry alone (no model)."),
+    ] = "auto",
+    geometry_weight: Annotated[
+        float, typer.Option(help="Weight λ of the geometric factors (--geometry auto / only).")
+    ] = 1.0,  # = geometry.DEFAULT_WEIGHT (a literal: importing it at startup pulls cv2; tested)
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
     """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""
@@ -131,7 +199,10 @@ def command(
     from relpose_cli.inference.pipeline import estimate_rotations, register_rotations
     from relpose_cli.model.weights import load_model, model_id
 
-    _validate(method, iterations, samples, distance, focal, grid_level, coarse_level)
+    _validate(method, iterations, samples, distance, focal, grid_level, coarse_level, geometry,
+              geometry_weight)
+    if register is not None and geometry == "only":
+        raise RelposeError("--geometry only cannot be combined with --register")
     _check_parent(out, "output")
     _check_parent(ply, "PLY file")
     _check_parent(colmap, "COLMAP folder")
@@ -139,8 +210,9 @@ def command(
         raise RelposeError(f"--colmap {colmap} exists and is not a folder")
     old = read_cameras(register) if register is not None else None
     photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks)
-    model = load_model(weights)
-    crops = load_crops(photo_set, model.image_size)
+    # --geometry only needs no network: the crops only give the boxes (and N) then
+    model = load_model(weights) if geometry != "only" else None
+    crops = load_crops(photo_set, model.image_size if model is not None else GEOMETRY_CROP)
     images = to_tensor([c.image for c in crops])
     widths = [c.width for c in crops]
     heights = [c.height for c in crops]
@@ -150,10 +222,16 @@ def command(
 
     with progress(quiet) as bar:
         if old is None:
+            factors, focal_sources = {}, {}
+            if geometry != "off":
+                factors, focal_sources = _geometry_factors(photo_set, crops, focal, bar)
             res = estimate_rotations(
                 model, images, method=method, seed=seed, iterations=iterations, samples=samples,
-                faithful=faithful, progress=bar, **table_opts,
+                faithful=faithful, progress=bar, factors=factors, geometry=geometry,
+                geometry_weight=geometry_weight, **table_opts,
             )
+            if geometry != "off":
+                res.settings["geometry_focal"] = focal_sources
         else:
             index = {n: k for k, n in enumerate(photo_set.names)}
             missing = [n for n in old.names if n not in index]
@@ -166,7 +244,8 @@ def command(
                 model, images, fixed, seed=seed,
                 samples=2000 if samples is None else samples, progress=bar,
             )
-    meta = {"model": model_id(model), "solver": res.settings}
+            res.settings["geometry"] = "off"  # registration uses the learned energies only
+    meta = {"model": model_id(model) if model is not None else None, "solver": res.settings}
     cams = Cameras.object_facing(
         photo_set.names, res.rotations, widths, heights, distance=distance, focal=focal,
         confidence=res.confidence, meta=meta,

@@ -12,34 +12,72 @@ import typer
 from relpose_cli.cli.common import console, handle_errors, progress
 from relpose_cli.config import ModelConfig, preset
 from relpose_cli.errors import RelposeError
-from relpose_cli.log import logger
 
 
 @handle_errors
 def command(
     data: Annotated[Path, typer.Argument(help="Render cache folder of .npz shards (see README).")],
-    out: Annotated[Path, typer.Option("--out", help="Run folder: last.pt, best.pt, log.csv, curve.png.")] = Path("runs/train"),
-    val_data: Annotated[Path | None, typer.Option("--val-data", help="Render cache of validation objects.")] = None,
-    preset_name: Annotated[str, typer.Option("--preset", help="Architecture preset: lite0-synthetic or paper.")] = "lite0-synthetic",
+    out: Annotated[
+        Path, typer.Option("--out", help="Run folder: last.pt, best.pt, log.csv, curve.png.")
+    ] = Path("runs/train"),
+    val_data: Annotated[
+        Path | None, typer.Option("--val-data", help="Render cache of validation objects.")
+    ] = None,
+    preset_name: Annotated[
+        str, typer.Option("--preset", help="Architecture preset: lite0-synthetic or paper.")
+    ] = "lite0-synthetic",
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 20000,
     batch_sequences: Annotated[int, typer.Option(help="Sequences per step.")] = 8,
-    views: Annotated[int, typer.Option(help="Views per sequence per step; all ordered pairs are used.")] = 5,
-    candidates: Annotated[int, typer.Option(help="Rotations in the softmax (ground truth + rotated-grid samples).")] = 256,
-    candidates_final: Annotated[int, typer.Option(help="Rotations in the softmax for the final phase.")] = 2048,
-    final_fraction: Annotated[float, typer.Option(help="Share of the steps trained with --candidates-final.")] = 0.3,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate of the head (backbone tail: x0.3).")] = 3e-4,
+    views: Annotated[
+        int, typer.Option(help="Views per sequence per step; all ordered pairs are used.")
+    ] = 5,
+    candidates: Annotated[
+        int, typer.Option(help="Rotations in the softmax (ground truth + rotated-grid samples).")
+    ] = 256,
+    candidates_final: Annotated[
+        int, typer.Option(help="Rotations in the softmax for the final phase.")
+    ] = 2048,
+    final_fraction: Annotated[
+        float, typer.Option(help="Share of the steps trained with --candidates-final.")
+    ] = 0.3,
+    lr: Annotated[
+        float, typer.Option(help="AdamW learning rate of the head (backbone tail: x0.3).")
+    ] = 3e-4,
     weight_decay: Annotated[float, typer.Option(help="AdamW weight decay.")] = 1e-4,
-    trainable_from: Annotated[int | None, typer.Option(help="First EfficientNet block fine-tuned (earlier ones frozen and cached).")] = None,
-    image_size: Annotated[int | None, typer.Option(help="Network input size (default from the preset).")] = None,
+    trainable_from: Annotated[
+        int | None,
+        typer.Option(help="First EfficientNet block fine-tuned (earlier ones frozen and cached)."),
+    ] = None,
+    image_size: Annotated[
+        int | None, typer.Option(help="Network input size (default from the preset).")
+    ] = None,
     val_every: Annotated[int, typer.Option(help="Validate every N steps.")] = 500,
     val_pairs: Annotated[int, typer.Option(help="Validation pairs per evaluation.")] = 200,
     ckpt_every: Annotated[int, typer.Option(help="Write last.pt every N steps.")] = 250,
-    time_limit: Annotated[float, typer.Option(help="Stop after this many minutes (0: no limit).")] = 0.0,
-    resume: Annotated[Path | None, typer.Option(help="Resume from a checkpoint written by this command (last.pt).")] = None,
-    init: Annotated[Path | None, typer.Option(help="Start from these weights (our format) instead of ImageNet.")] = None,
-    max_sequences: Annotated[int | None, typer.Option(help="Use at most this many training sequences.")] = None,
+    time_limit: Annotated[
+        float, typer.Option(help="Stop after this many minutes (0: no limit).")
+    ] = 0.0,
+    resume: Annotated[
+        Path | None,
+        typer.Option(help="Resume from a checkpoint written by this command (last.pt)."),
+    ] = None,
+    init: Annotated[
+        Path | None, typer.Option(help="Start from these weights (our format) instead of ImageNet.")
+    ] = None,
+    max_sequences: Annotated[
+        int | None, typer.Option(help="Use at most this many training sequences.")
+    ] = None,
     threads: Annotated[int, typer.Option(help="torch CPU threads per process.")] = 2,
-    tiny: Annotated[bool, typer.Option(help="Tiny random model without pretrained weights (smoke tests).")] = False,
+    model_kind: Annotated[
+        str,
+        typer.Option(
+            "--model",
+            help="relpose (energy model) or regression (the paper's direct-regression baseline).",
+        ),
+    ] = "relpose",
+    tiny: Annotated[
+        bool, typer.Option(help="Tiny random model without pretrained weights (smoke tests).")
+    ] = False,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -55,16 +93,31 @@ def command(
         raise RelposeError(f"training data folder not found: {data}")
     init_distributed()
     rank, world = _rank_world()
-    logging.basicConfig(level=logging.INFO if not quiet else logging.WARNING,
-                        format="%(asctime)s %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if not quiet else logging.WARNING, format="%(asctime)s %(message)s"
+    )
     cfg_model: ModelConfig = preset(preset_name)
     if tiny:
         cfg_model = ModelConfig(image_size=32, spatial_channels=8, hidden=32)
-    overrides = {k: v for k, v in {"trainable_from": trainable_from, "image_size": image_size}.items()
-                 if v is not None}
+    overrides = {
+        k: v
+        for k, v in {"trainable_from": trainable_from, "image_size": image_size}.items()
+        if v is not None
+    }
     if overrides:
         cfg_model = ModelConfig(**{**cfg_model.to_dict(), **overrides})
-    if init is not None:
+    if model_kind not in ("relpose", "regression"):
+        raise RelposeError(f"--model must be relpose or regression, got {model_kind!r}")
+    if model_kind == "regression":
+        from relpose_cli.model.regression import RegressionConfig, build_regression_model
+
+        model = build_regression_model(
+            RegressionConfig(
+                image_size=cfg_model.image_size, trainable_from=cfg_model.trainable_from
+            ),
+            pretrained_backbone=not tiny,
+        )
+    elif init is not None:
         model = load_model(init)
     else:
         model = RelPoseModel(cfg_model, pretrained_backbone=not tiny)
@@ -72,13 +125,27 @@ def command(
     if world > 1:  # each rank trains on its own slice of the sequences
         bank = bank.subset(range(rank, bank.num_sequences, world))
     val = load_render_cache(val_data) if val_data else None
-    cfg = TrainConfig(steps=steps, batch_sequences=batch_sequences, views=views,
-                      candidates=candidates, candidates_final=candidates_final,
-                      final_fraction=final_fraction, lr=lr, weight_decay=weight_decay,
-                      val_every=val_every, val_pairs=val_pairs, ckpt_every=ckpt_every,
-                      time_limit_min=time_limit, seed=seed)
-    meta = {"training_data": str(data), "sequences": bank.num_sequences * world,
-            "images": len(bank.images) * world, "preset": preset_name}
+    cfg = TrainConfig(
+        steps=steps,
+        batch_sequences=batch_sequences,
+        views=views,
+        candidates=candidates,
+        candidates_final=candidates_final,
+        final_fraction=final_fraction,
+        lr=lr,
+        weight_decay=weight_decay,
+        val_every=val_every,
+        val_pairs=val_pairs,
+        ckpt_every=ckpt_every,
+        time_limit_min=time_limit,
+        seed=seed,
+    )
+    meta = {
+        "training_data": str(data),
+        "sequences": bank.num_sequences * world,
+        "images": len(bank.images) * world,
+        "preset": preset_name,
+    }
     with progress(quiet or rank != 0) as bar:
         cache_trunk(bank, model.backbone.trunk, model.image_size, progress=bar)
         if val is not None:

@@ -9,6 +9,15 @@ The estimator is a parameter (`Estimator`: views + method name -> rotations), so
 tested with fakes and the same code runs the network, the regression baseline and COLMAP.
 Results are plain dicts (JSON-ready): per-sequence `rows`, per-category and summary tables
 recomputed from the rows, so shards merge by concatenating rows (`merge_results`).
+
+Two-view geometry methods ("hybrid" = coordinate ascent on learned + geometric factors,
+"geometry-only" = the factors alone; see relpose_cli.inference.geometry) also get the full
+frames, their object boxes and intrinsics K (`Views.frames / boxes / Ks`, `load_geometry_views`):
+file-backed datasets (CO3D, folders) read the full photos, take the square crop box the network
+crop uses (seq.boxes, else the mask's box, else the whole image) and the dataset's K when it is a
+plausible pixel K (else the default field of view); in-memory renders (the synthetic dataset)
+only keep their crops, so the crop itself is the "full image" and K is the crop's own
+intrinsics (the render camera shifted to the crop origin and scaled to the crop size).
 """
 
 from __future__ import annotations
@@ -36,7 +45,10 @@ METHODS = PIPELINE_METHODS + (
     "regression",  # direct relative-rotation regression linked by a spanning tree
     "colmap",  # SIFT + exhaustive matching + incremental mapping (pycolmap)
     "novel-view",  # register one new view given N views with ground-truth rotations
+    "hybrid",  # coordinate ascent on learned energies + two-view geometric factors, refined
+    "geometry-only",  # coordinate ascent on the two-view geometric factors alone (no network)
 )
+GEOMETRY_METHODS = {"hybrid": "auto", "geometry-only": "only"}  # method -> --geometry mode
 DEFAULT_NS = (3, 5, 10, 20)
 
 
@@ -47,12 +59,18 @@ class Views:
     crops: (N, S, S, 3) uint8 RGB object crops. paths: source image files (None for in-memory
     datasets). seed: per-sequence seed for stochastic solvers. known: for "novel-view" only,
     (N-1, 3, 3) ground-truth R_cam_from_world of the first N-1 views; the last view is new.
+    For the two-view geometry methods only: frames, N full images (H, W, 3) uint8; boxes (N, 4)
+    object boxes (x1, y1, x2, y2) in their pixels (None = whole images); Ks (N, 3, 3) their
+    intrinsics.
     """
 
     crops: np.ndarray
     paths: list[Path] | None = None
     seed: int = 0
     known: np.ndarray | None = None
+    frames: list[np.ndarray] | None = None
+    boxes: np.ndarray | None = None
+    Ks: np.ndarray | None = None
 
 
 # views, method -> (N, 3, 3) R_cam_from_world (any gauge, except "novel-view": the gauge of known)
@@ -136,6 +154,7 @@ def evaluate_sequence(
     rows: list[dict[str, Any]] = []
     skipped: list[int] = []
     crops: dict[int, np.ndarray] = {}
+    full: dict[int, tuple[np.ndarray, np.ndarray | None, np.ndarray]] = {}
     seed = sequence_seed(cfg.seed, seq.category, seq.name) % (2**31)
     for n in cfg.ns:
         if len(seq) < n:
@@ -156,6 +175,17 @@ def evaluate_sequence(
                 seed=seed,
                 known=R_gt[:-1] if method == "novel-view" else None,
             )
+            if method in GEOMETRY_METHODS:
+                need = [int(i) for i in idx if int(i) not in full]
+                if need:
+                    frames, boxes, Ks = load_geometry_views(dataset, seq, need)
+                    for k, i in enumerate(need):
+                        full[i] = (frames[k], None if boxes is None else boxes[k], Ks[k])
+                parts = [full[int(i)] for i in idx]
+                views.frames = [f for f, _, _ in parts]
+                has_box = all(b is not None for _, b, _ in parts)
+                views.boxes = np.stack([b for _, b, _ in parts]) if has_box else None
+                views.Ks = np.stack([K for _, _, K in parts])
             start = time.perf_counter()
             R_pred = np.asarray(estimator(views, method), dtype=np.float64)
             seconds = time.perf_counter() - start
@@ -178,6 +208,72 @@ def evaluate_sequence(
             }
             rows.append(row)
     return rows, skipped
+
+
+def plausible_K(K: np.ndarray, width: int, height: int) -> bool:
+    """Whether K (3, 3) looks like pixel intrinsics of a width x height image.
+
+    Datasets without real intrinsics store placeholders (e.g. the identity); those fail here:
+    positive focals of at least a tenth of the image and a principal point inside the image.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        return False
+    side = 0.1 * max(width, height)
+    return bool(K[0, 0] >= side and K[1, 1] >= side and 0 < K[0, 2] < width
+                and 0 < K[1, 2] < height and np.allclose(K[2], [0.0, 0.0, 1.0]))
+
+
+def _frame_K(seq: Sequence, i: int, width: int, height: int) -> np.ndarray:
+    from relpose_cli.inference.geometry import default_intrinsics
+
+    K = np.asarray(seq.K[i], dtype=np.float64)
+    return K if plausible_K(K, width, height) else default_intrinsics(width, height)
+
+
+def _file_frame(seq: Sequence, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Full photo (H, W, 3), the square box of its network crop (4,) and K (3, 3) of frame i.
+
+    Box priority as in `relpose_cli.data.co3d.crop_frame`: seq.boxes, the mask, the whole image.
+    """
+    from relpose_cli.data.images import (
+        check_box,
+        mask_box,
+        read_image,
+        read_mask,
+        square_box,
+        whole_image_box,
+    )
+
+    path = Path(seq.image_paths[i])
+    image = read_image(path)
+    h, w = image.shape[:2]
+    box = None
+    if seq.boxes is not None:
+        box = tuple(float(v) for v in seq.boxes[i])
+    elif seq.mask_paths is not None and seq.mask_paths[i] is not None:
+        mpath = Path(seq.mask_paths[i])  # type: ignore[arg-type]
+        if mpath.is_file():
+            mask = read_mask(mpath)
+            if mask.shape[:2] == image.shape[:2]:
+                box = mask_box(mask)
+    sq = whole_image_box(w, h) if box is None else square_box(check_box(box, w, h, str(path)))
+    return image, np.asarray(sq, dtype=np.float64), _frame_K(seq, i, w, h)
+
+
+def load_geometry_views(
+    dataset: SequenceDataset, seq: Sequence, indices: list[int]
+) -> tuple[list[np.ndarray], np.ndarray | None, np.ndarray]:
+    """Full frames, object boxes (k, 4) or None and intrinsics (k, 3, 3) of frames `indices`.
+
+    A dataset may provide its own `load_frames(seq, indices)` (the in-memory renders do);
+    otherwise the frames are read from seq.image_paths (see the module docstring).
+    """
+    own = getattr(dataset, "load_frames", None)
+    if own is not None:
+        return own(seq, indices)
+    parts = [_file_frame(seq, int(i)) for i in indices]
+    return [p[0] for p in parts], np.stack([p[1] for p in parts]), np.stack([p[2] for p in parts])
 
 
 def run_evaluation(
@@ -348,9 +444,11 @@ def model_estimator(
 ) -> Estimator:
     """An Estimator running RelPose solvers (`model`), the regression baseline and COLMAP.
 
-    model: a RelPoseModel (needed for the pipeline methods and novel-view); regression: a
+    model: a RelPoseModel (needed for the pipeline methods, novel-view and hybrid); regression: a
     RegressionModel (needed for "regression"). iterations / samples: solver overrides (None =
-    the pipeline's defaults; the "-faithful" method uses the paper's settings).
+    the pipeline's defaults; the "-faithful" method uses the paper's settings). "hybrid" and
+    "geometry-only" run coordinate ascent with `--geometry auto` / `only` on two-view factors
+    estimated from Views.frames / boxes / Ks (inside the timed call), λ = the default weight.
     """
     import torch
 
@@ -371,8 +469,22 @@ def model_estimator(
 
             reg = needs(regression, method, "--regression-weights")
             return regression_rotations(reg, to_tensor(list(views.crops))).numpy()
-        net = needs(model, method, "a RelPose model (--weights)")
         images = to_tensor(list(views.crops))
+        if method in GEOMETRY_METHODS:
+            from relpose_cli.inference.pipeline import estimate_geometry_factors, estimate_rotations
+
+            mode = GEOMETRY_METHODS[method]
+            net = needs(model, method, "a RelPose model (--weights)") if mode != "only" else None
+            frames = needs(views.frames, method, "full frames (Views.frames)")
+            Ks = needs(views.Ks, method, "intrinsics (Views.Ks)")
+            factors = estimate_geometry_factors(frames, views.boxes, Ks)
+            with torch.no_grad():
+                res = estimate_rotations(
+                    net, images, method="coordinate-ascent", seed=views.seed,
+                    iterations=iterations, samples=samples, factors=factors, geometry=mode,
+                )
+            return res.rotations.detach().double().numpy()
+        net = needs(model, method, "a RelPose model (--weights)")
         if method == "novel-view":
             from relpose_cli.inference.pipeline import register_rotations
 
@@ -462,6 +574,19 @@ class InMemoryDataset:
     def sequences(self) -> list[Sequence]:
         return list(self._seqs)
 
+    def load_frames(
+        self, seq: Sequence, indices: Any
+    ) -> tuple[list[np.ndarray], None, np.ndarray]:
+        """The stored renders as full frames (no box: the whole render) and their K (k, 3, 3).
+
+        Only crops are kept, so a frame is its crop; K is seq.K (the synthetic dataset stores
+        the crop's own intrinsics there) when plausible, else the default field of view.
+        """
+        imgs = self._images[f"{seq.category}/{seq.name}"][list(indices)]
+        Ks = np.stack([_frame_K(seq, int(i), im.shape[1], im.shape[0])
+                       for i, im in zip(indices, imgs, strict=True)])
+        return list(imgs), None, Ks
+
     def load_crops(self, seq: Sequence, indices: Any, size: int) -> np.ndarray:
         from PIL import Image
 
@@ -486,6 +611,22 @@ def _round_robin(specs: list[Any], count: int) -> list[Any]:
             if depth < len(by_cat[cat]) and len(out) < count:
                 out.append(by_cat[cat][depth])
         depth += 1
+    return out
+
+
+def crop_intrinsics(K: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
+    """K (3, 3) of a (size, size) crop of the square `box` of a frame with intrinsics K.
+
+    The box is rounded outward to whole pixels as `relpose_cli.data.synthetic.crop_resize`
+    does (origin floor(x1), floor(y1); side ceil of the larger extent), then scaled to `size`.
+    """
+    x1, y1 = math.floor(box[0]), math.floor(box[1])
+    side = max(math.ceil(max(box[2] - x1, box[3] - y1)), 1)
+    s = size / side
+    out = np.asarray(K, dtype=np.float64).copy()
+    out[0, 2] -= x1
+    out[1, 2] -= y1
+    out[:2] *= s
     return out
 
 
@@ -519,7 +660,9 @@ def synthetic_dataset(
     seqs, images = [], {}
     for group, spec in chosen:
         rng = np.random.default_rng(sequence_seed(seed, "synthetic", spec.name))
-        imgs, R = synthetic.render_views(spec, n_views, rng, image_size=image_size, mode="band")
+        imgs, R, boxes, cams = synthetic.render_views(
+            spec, n_views, rng, image_size=image_size, mode="band", return_boxes=True
+        )
         name = spec.name.replace("/", "_")
         images[f"{spec.category}/{name}"] = np.asarray(imgs)
         v = len(R)
@@ -527,7 +670,8 @@ def synthetic_dataset(
             name=name, category=spec.category, group=group,
             image_paths=[Path(f"{spec.category}/{name}/{i:03d}.png") for i in range(v)],
             R=np.asarray(R, dtype=np.float64), t=np.tile([0.0, 0.0, 1.0], (v, 1)),
-            K=np.tile(np.eye(3), (v, 1, 1)),  # crops of renders: no meaningful pixel K
+            K=np.stack([crop_intrinsics(c.K, b, image_size) for c, b in zip(cams, boxes,
+                                                                            strict=True)]),
             sizes=np.full((v, 2), image_size, dtype=np.int64),
         ))
     return InMemoryDataset("synthetic", seqs, images)

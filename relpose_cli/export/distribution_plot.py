@@ -12,10 +12,15 @@ from relpose_cli.geometry.rotations import euler_yaw_pitch_roll
 from relpose_cli.io import atomic_path
 
 
-def plot_distribution(rotations: torch.Tensor, probs: torch.Tensor, out_png: str | Path,
-                      gt: torch.Tensor | None = None, title: str = "",
-                      images: tuple[np.ndarray, np.ndarray] | None = None,
-                      max_points: int = 4000) -> Path:
+def plot_distribution(
+    rotations: torch.Tensor,
+    probs: torch.Tensor,
+    out_png: str | Path,
+    gt: torch.Tensor | None = None,
+    title: str = "",
+    images: tuple[np.ndarray, np.ndarray] | None = None,
+    max_points: int = 4000,
+) -> Path:
     """Scatter the most probable rotations (marker size ∝ probability) on a Mollweide map.
 
     Position: yaw (longitude) and pitch (latitude) of R = Ry(yaw) Rx(pitch) Rz(roll); colour: roll
@@ -43,12 +48,24 @@ def plot_distribution(rotations: torch.Tensor, probs: torch.Tensor, out_png: str
         left = 0.05
     ax = fig.add_axes([left, 0.08, 0.98 - left - 0.12, 0.84], projection="mollweide")
     sizes = 2000.0 * p / max(p.max(), 1e-12) * max(0.05, min(1.0, p.max() * 50))
-    ax.scatter(ypr[:, 0], ypr[:, 1], s=np.maximum(sizes, 0.5),
-               c=cmap((ypr[:, 2] + math.pi) / (2 * math.pi)), alpha=0.8, linewidths=0)
+    ax.scatter(
+        ypr[:, 0],
+        ypr[:, 1],
+        s=np.maximum(sizes, 0.5),
+        c=cmap((ypr[:, 2] + math.pi) / (2 * math.pi)),
+        alpha=0.8,
+        linewidths=0,
+    )
     if gt is not None:
         g = euler_yaw_pitch_roll(gt.double()[None])[0].numpy()
-        ax.scatter([g[0]], [g[1]], s=500, facecolors="none",
-                   edgecolors=[cmap((g[2] + math.pi) / (2 * math.pi))], linewidths=2.5)
+        ax.scatter(
+            [g[0]],
+            [g[1]],
+            s=500,
+            facecolors="none",
+            edgecolors=[cmap((g[2] + math.pi) / (2 * math.pi))],
+            linewidths=2.5,
+        )
         ax.scatter([g[0]], [g[1]], s=560, facecolors="none", edgecolors="black", linewidths=0.8)
     ax.grid(True, alpha=0.3)
     ax.set_xlabel("yaw")

@@ -81,7 +81,8 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
         -2,
     ) / (2.0 * r.clamp_min(1e-12))[..., None]  # fmt: skip
     best = t.argmax(-1)
-    q = torch.take_along_dim(cands, best[..., None, None].expand(best.shape + (1, 4)), -2)[..., 0, :]
+    pick = best[..., None, None].expand(best.shape + (1, 4))
+    q = torch.take_along_dim(cands, pick, -2)[..., 0, :]
     q = q / q.norm(dim=-1, keepdim=True)
     return torch.where(q[..., :1] < 0, -q, q)
 

@@ -63,7 +63,12 @@ def super_fibonacci(n: int, dtype: torch.dtype = torch.float32) -> Tensor:
     alpha = 2.0 * math.pi * s / math.sqrt(2.0)
     beta = 2.0 * math.pi * s / _psi()
     q = torch.stack(
-        [r * torch.sin(alpha), r * torch.cos(alpha), big_r * torch.sin(beta), big_r * torch.cos(beta)],
+        [
+            r * torch.sin(alpha),
+            r * torch.cos(alpha),
+            big_r * torch.sin(beta),
+            big_r * torch.cos(beta),
+        ],
         -1,
     )
     return quaternion_to_matrix(q).to(dtype)

@@ -30,8 +30,9 @@ class PairDistribution:
 
 
 @torch.no_grad()
-def pair_distribution(model, feat1: Tensor, feat2: Tensor, rotations: Tensor,
-                      chunk: int = 65536) -> PairDistribution:
+def pair_distribution(
+    model, feat1: Tensor, feat2: Tensor, rotations: Tensor, chunk: int = 65536
+) -> PairDistribution:
     """Energies of `rotations` (Q, 3, 3) as R_2_from_1 for one pair of features (D,) -> softmax."""
     pair = model.pair_embedding(feat1[None], feat2[None])
     parts = [
@@ -49,8 +50,9 @@ class Mode:
     peak: float  # probability of the single best rotation
 
 
-def find_modes(dist: PairDistribution, radius_deg: float = 15.0, top: int = 5,
-               min_mass: float = 0.0) -> list[Mode]:
+def find_modes(
+    dist: PairDistribution, radius_deg: float = 15.0, top: int = 5, min_mass: float = 0.0
+) -> list[Mode]:
     """Greedy non-maximum suppression: repeatedly take the most probable unassigned rotation as a
     mode and assign it the mass of every unassigned rotation within `radius_deg` of it."""
     probs = dist.probs
@@ -61,8 +63,10 @@ def find_modes(dist: PairDistribution, radius_deg: float = 15.0, top: int = 5,
     for idx in order[: min(len(order), 5000)].tolist():
         if assigned[idx]:
             continue
-        near = (geodesic_distance(dist.rotations[idx].expand_as(dist.rotations), dist.rotations)
-                < radius) & ~assigned
+        near = (
+            geodesic_distance(dist.rotations[idx].expand_as(dist.rotations), dist.rotations)
+            < radius
+        ) & ~assigned
         assigned |= near
         mass = float(probs[near].sum())
         if mass < min_mass:
@@ -73,7 +77,8 @@ def find_modes(dist: PairDistribution, radius_deg: float = 15.0, top: int = 5,
     return modes
 
 
-def count_separated_modes(dist: PairDistribution, separation_deg: float = 45.0,
-                          min_mass: float = 0.1) -> int:
-    """Modes holding at least `min_mass` each and at least `separation_deg` apart (symmetry test)."""
+def count_separated_modes(
+    dist: PairDistribution, separation_deg: float = 45.0, min_mass: float = 0.1
+) -> int:
+    """Modes of at least `min_mass` each, at least `separation_deg` apart (the symmetry test)."""
     return len(find_modes(dist, separation_deg, top=10, min_mass=min_mass))

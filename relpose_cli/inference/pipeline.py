@@ -5,6 +5,12 @@ cells refined to level 3), MST on the table, coordinate ascent whose discrete mo
 made on the table and whose steps are scored by the MLP itself. faithful=True is the paper:
 a full level-3 table (36,864 rotations) for the MST, then 200 random-camera steps with 250,000
 uniform samples each, all scored by the MLP.
+
+Two-view geometry (`geometry` = "auto" | "off" | "only", see relpose_cli.inference.geometry):
+"auto" adds the factors λ·g_ij of the pairs with a trustworthy SIFT + essential-matrix estimate
+to the learned energies (pairs without one keep the learned energy, so no factors = learned
+only, bit for bit); "only" solves on the factors alone over a flat table (no model needed);
+after the solve, both refine the rotations below the grid resolution over the geometric edges.
 """
 
 from __future__ import annotations
@@ -17,7 +23,15 @@ import torch
 from torch import Tensor
 
 from relpose_cli.errors import RelposeError
-from relpose_cli.inference.pairwise import ModelScorer, PairwiseTable, compute_table, encode_images
+from relpose_cli.geometry.so3_grid import healpix_grid
+from relpose_cli.inference import geometry as geo
+from relpose_cli.inference.pairwise import (
+    GridTableScorer,
+    ModelScorer,
+    PairwiseTable,
+    compute_table,
+    encode_images,
+)
 from relpose_cli.inference.solvers import (
     METHODS,
     coordinate_ascent,
@@ -27,6 +41,7 @@ from relpose_cli.inference.solvers import (
     sequential,
 )
 from relpose_cli.inference.solvers.base import ProgressFn, camera_confidence, joint_score
+from relpose_cli.log import logger
 
 FAST_TABLE = {"level": 3, "coarse_level": 1, "top_cells": 32}
 FAITHFUL_TABLE = {"level": 3, "coarse_level": None, "top_cells": 0}
@@ -83,6 +98,52 @@ def build_scorer(
     return ModelScorer(model, feats, table)
 
 
+def estimate_geometry_factors(
+    images: list[np.ndarray],
+    boxes: list | np.ndarray | None,
+    Ks: list[np.ndarray] | np.ndarray,
+    progress=None,
+) -> dict[tuple[int, int], geo.Factor]:
+    """Two-view factors of N full images (H, W, 3) uint8 with object boxes and Ks (N, 3, 3).
+
+    `geo.estimate_factors` with a "two-view geometry" task in the Rich `progress` (if given).
+    """
+    return geo.estimate_factors(images, boxes, Ks, progress=_task(progress, "two-view geometry"))
+
+
+def _geometry_only_scorer(
+    n: int, faithful: bool, level: int | None, factors, weight: float
+) -> geo.HybridScorer:
+    """The factors alone on a flat table over the HEALPix grid the learned table would use."""
+    lv = (FAITHFUL_TABLE if faithful else FAST_TABLE)["level"] if level is None else level
+    lost = _unreached(n, factors)
+    if lost:
+        logger.warning(
+            "--geometry only: %d of %d images share no two-view factor with the first image "
+            "(directly or through others); their rotations are arbitrary", len(lost), n,
+        )
+    # geo.geometry_only_scorer's flat table, with the KD-tree nearest lookup of GridTableScorer
+    # (TableScorer's dense (Q, G) lookup on the 36,864-rotation grid made a 20-image solve ~60x
+    # slower); same energies, same answers.
+    grid = healpix_grid(lv)
+    flat = GridTableScorer(grid, torch.zeros(n, n, grid.shape[0], dtype=torch.float32))
+    return geo.HybridScorer(flat, factors, weight)
+
+
+def _unreached(n: int, factors) -> list[int]:
+    """Images not connected to image 0 through pairs with a factor."""
+    links: dict[int, set[int]] = {k: set() for k in range(n)}
+    for i, j in factors:
+        links[i].add(j)
+        links[j].add(i)
+    seen, todo = {0}, [0]
+    while todo:
+        for m in links[todo.pop()] - seen:
+            seen.add(m)
+            todo.append(m)
+    return [k for k in range(n) if k not in seen]
+
+
 def estimate_rotations(
     model,
     images: Tensor,
@@ -95,17 +156,33 @@ def estimate_rotations(
     level: int | None = None,
     coarse_level: int | None = -1,
     top_cells: int | None = None,
+    factors: dict[tuple[int, int], geo.Factor] | None = None,
+    geometry: str = "off",
+    geometry_weight: float = geo.DEFAULT_WEIGHT,
 ) -> SolveResult:
     """Rotations of N images (N, 3, S, S) by `method` (one of METHODS).
 
     iterations: coordinate-ascent steps (faithful, default 200) / max sweeps (fast, default 10) /
     gradient-ascent Adam steps (default 200). samples: uniform candidates per step (faithful
     default 250,000; fast default 0). progress: a Rich Progress (tasks features, pairs,
-    iterations) or None.
+    iterations) or None. factors: two-view factors {(i, j): Factor on R_j_from_i} (from
+    `estimate_geometry_factors`); geometry: "off" ignores them, "auto" adds them to the learned
+    energies (weight λ = geometry_weight), "only" uses them alone (`model` may then be None and
+    only images.shape[0] is read); with factors, "auto" and "only" end with
+    `geo.refine_rotations`.
     """
     if method not in METHODS:
         raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress)
+    geo.check_mode(geometry)
+    factors = dict(factors or {})
+    if geometry == "only":
+        if images.shape[0] < 2:
+            raise RelposeError(f"need at least 2 images, got {images.shape[0]}")
+        scorer = _geometry_only_scorer(images.shape[0], faithful, level, factors, geometry_weight)
+    else:
+        scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress)
+        if geometry == "auto" and factors:
+            scorer = geo.HybridScorer(scorer, factors, geometry_weight)
     gen = torch.Generator().manual_seed(seed)
     if method == "sequential":
         res = sequential(scorer)
@@ -123,16 +200,29 @@ def estimate_rotations(
             scorer, init, iterations=200 if iterations is None else iterations,
             progress=_task(progress, "iterations"),
         )
+    rotations, confidence = res.rotations, res.confidence
+    refined = geometry != "off" and bool(factors)
+    if refined:
+        rotations = geo.refine_rotations(rotations, factors)
+        confidence = camera_confidence(scorer, rotations)
+    # the geometry-only scorer has no model table (and makes no MLP evaluations)
+    table = getattr(scorer, "table", None)
+    if table is None:
+        table = PairwiseTable(scorer.grid, scorer.energies, 0)
     settings = {
         "method": method,
         "faithful": faithful,
         "seed": seed,
         "iterations": iterations,
         "samples": samples,
-        "evaluations": scorer.table.evaluations + scorer.evaluations,
-        "grid_level": _level_of(scorer.table.grid.shape[0]),
+        "evaluations": table.evaluations + int(getattr(scorer, "evaluations", 0)),
+        "grid_level": _level_of(table.grid.shape[0]),
+        "geometry": geometry,
+        "geometry_weight": float(geometry_weight),
+        "geometry_factors": len(factors) if geometry != "off" else 0,
+        "geometry_refined": refined,
     }
-    return SolveResult(res.rotations, res.confidence, res.history, scorer.table, settings)
+    return SolveResult(rotations, confidence, res.history, table, settings)
 
 
 def _level_of(size: int) -> int | None:

@@ -37,7 +37,9 @@ class TableScorer:
             raise ValueError(f"grid must be (G, 3, 3), got {tuple(grid.shape)}")
         n = energies.shape[0]
         if energies.shape != (n, n, grid.shape[0]):
-            raise ValueError(f"energies must be (N, N, {grid.shape[0]}), got {tuple(energies.shape)}")
+            raise ValueError(
+                f"energies must be (N, N, {grid.shape[0]}), got {tuple(energies.shape)}"
+            )
         self.grid = grid
         self.energies = energies
         self.n = n

@@ -32,7 +32,8 @@ class EnergyHead(nn.Module):
     """MLP over (pair feature, rotation) -> energy; the paper's 3-layer head.
 
     `embed_feature` maps the pair feature to `hidden`, `embed_query` maps the encoded rotation to
-    `hidden`; they are summed, then LeakyReLU → Linear → LeakyReLU → Linear → (LeakyReLU) → Linear(1).
+    `hidden`; they are summed, then LeakyReLU → Linear → LeakyReLU → Linear → (LeakyReLU) →
+    Linear(1).
     The pair half is computed once per pair, the rotation half once per candidate.
     """
 

@@ -33,9 +33,9 @@ class RegressionConfig:
     """Architecture of a regression baseline; stored in its checkpoint."""
 
     backbone: str = "efficientnet-lite0"
-    image_size: int = 192
+    image_size: int = 160
     hidden: int = 256
-    trainable_from: int = 8
+    trainable_from: int = 11
 
 
 class RotationMLP(nn.Module):
@@ -78,10 +78,13 @@ class RegressionModel(nn.Module):
         c = int(backbone.out_channels)
         self.mlp = RotationMLP(2 * c, hidden)
 
-    def encode(self, images: Tensor) -> Tensor:
-        """(N, 3, S, S) -> (N, C) features (spatial maps are average-pooled)."""
-        f = self.backbone(images)
+    def features_from_map(self, f: Tensor) -> Tensor:
+        """Backbone output (N, C, h, w) or (N, C) -> (N, C) features (maps are average-pooled)."""
         return f.mean((-2, -1)) if f.ndim == 4 else f
+
+    def encode(self, images: Tensor) -> Tensor:
+        """(N, 3, S, S) -> (N, C) features."""
+        return self.features_from_map(self.backbone(images))
 
     def predict(self, feat_i: Tensor, feat_j: Tensor) -> Tensor:
         """(P, C) features x2 -> (P, 3, 3) predicted R_j_from_i."""

@@ -29,13 +29,23 @@ BUNDLED = Path(__file__).resolve().parent.parent / "weights" / "relpose-lite0-sy
 
 
 def save_checkpoint(
-    model: RelPoseModel, path: str | Path, meta: dict | None = None, half: bool = False,
+    model: RelPoseModel,
+    path: str | Path,
+    meta: dict | None = None,
+    half: bool = False,
     extra: dict | None = None,
 ) -> Path:
-    """Write `model` in our format (atomically). `extra` (optimiser state, ...) is kept for resuming."""
-    state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in model.state_dict().items()}
-    payload = {"format": FORMAT, "config": model.config.to_dict(), "state_dict": state,
-               "meta": meta or {}}
+    """Write `model` in our format, atomically; `extra` (optimiser state, step) is for resuming."""
+    state = {
+        k: (v.half() if half and v.is_floating_point() else v)
+        for k, v in model.state_dict().items()
+    }
+    payload = {
+        "format": FORMAT,
+        "config": model.config.to_dict(),
+        "state_dict": state,
+        "meta": meta or {},
+    }
     if extra:
         payload["extra"] = extra
     with atomic_path(path) as tmp:
@@ -50,10 +60,21 @@ def read_checkpoint(path: str | Path) -> dict:
         raise RelposeError(f"checkpoint not found: {path}")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, ValueError, OSError, io.UnsupportedOperation) as e:
-        raise RelposeError(f"cannot read checkpoint {path}: not a valid PyTorch file ({type(e).__name__})") from None
+    except (
+        RuntimeError,
+        EOFError,
+        pickle.UnpicklingError,
+        ValueError,
+        OSError,
+        io.UnsupportedOperation,
+    ) as e:
+        raise RelposeError(
+            f"cannot read checkpoint {path}: not a valid PyTorch file ({type(e).__name__})"
+        ) from None
     if not isinstance(data, dict):
-        raise RelposeError(f"cannot read checkpoint {path}: expected a dict, got {type(data).__name__}")
+        raise RelposeError(
+            f"cannot read checkpoint {path}: expected a dict, got {type(data).__name__}"
+        )
     return data
 
 
@@ -99,7 +120,9 @@ def load_model(path: str | Path | None = None) -> RelPoseModel:
     elif "state_dict" in data:
         model = load_official(data["state_dict"], path)
     else:
-        raise RelposeError(f"checkpoint {path}: neither a relpose nor an official RelPose checkpoint")
+        raise RelposeError(
+            f"checkpoint {path}: neither a relpose nor an official RelPose checkpoint"
+        )
     model.eval()
     model.source_path = path  # type: ignore[attr-defined]
     model.meta = data.get("meta", {})  # type: ignore[attr-defined]
@@ -107,7 +130,7 @@ def load_model(path: str | Path | None = None) -> RelPoseModel:
 
 
 def official_head_layout(state: dict) -> str:
-    """'v2' when the MLP's last Linear is `layers.5` (current release), 'v1' when it is `layers.4`."""
+    """'v2' if the MLP's last Linear is `layers.5` (current release), 'v1' if `layers.4`."""
     if "layers.5.weight" in state:
         return "v2"
     if "layers.4.weight" in state:
@@ -124,8 +147,11 @@ def load_official(state: dict, path: Path | str = "<state dict>") -> RelPoseMode
     """
     state = {k.removeprefix("module."): v for k, v in state.items()}
     config = ModelConfig(
-        backbone="resnet50-aa", image_size=224, pair_encoder="concat",
-        head_layout=official_head_layout(state), rotation_input="pytorch3d-row",
+        backbone="resnet50-aa",
+        image_size=224,
+        pair_encoder="concat",
+        head_layout=official_head_layout(state),
+        rotation_input="pytorch3d-row",
     )
     renamed = {}
     for k, v in state.items():

@@ -42,7 +42,9 @@ class SequenceBank:
         mask = torch.isin(self.seq, torch.tensor(keep, dtype=self.seq.dtype))
         seq = torch.tensor([remap[int(s)] for s in self.seq[mask]], dtype=torch.long)
         return SequenceBank(
-            self.images[mask], self.R[mask], seq,
+            self.images[mask],
+            self.R[mask],
+            seq,
             [self.categories[s] for s in keep] if self.categories else [],
             self.symmetric[keep] if self.symmetric is not None else None,
             self.trunk[mask] if self.trunk is not None else None,
@@ -54,7 +56,9 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> S
     folder = Path(folder)
     shards = sorted(folder.glob("*.npz"))
     if not shards:
-        raise RelposeError(f"no .npz shards in {folder} (render some with python -m relpose_cli.data.synthetic)")
+        raise RelposeError(
+            f"no .npz shards in {folder} (render some with python -m relpose_cli.data.synthetic)"
+        )
     images, rots, seqs, cats, syms = [], [], [], [], []
     n = 0
     for shard in shards:
@@ -66,7 +70,9 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> S
         except (OSError, KeyError, ValueError) as e:
             raise RelposeError(f"cannot read render shard {shard}: {e}") from None
         if im.ndim != 5 or R.shape != im.shape[:2] + (3, 3):
-            raise RelposeError(f"render shard {shard}: images {im.shape} and rotations {R.shape} disagree")
+            raise RelposeError(
+                f"render shard {shard}: images {im.shape} and rotations {R.shape} disagree"
+            )
         B, V = im.shape[:2]
         images.append(torch.from_numpy(im.reshape(B * V, *im.shape[2:])))
         rots.append(torch.from_numpy(R.reshape(B * V, 3, 3).astype(np.float32)))
@@ -76,7 +82,9 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> S
         n += B
         if max_sequences and n >= max_sequences:
             break
-    bank = SequenceBank(torch.cat(images), torch.cat(rots), torch.cat(seqs), cats, torch.tensor(syms))
+    bank = SequenceBank(
+        torch.cat(images), torch.cat(rots), torch.cat(seqs), cats, torch.tensor(syms)
+    )
     if max_sequences and n > max_sequences:
         bank = bank.subset(range(max_sequences))
     return bank
@@ -86,8 +94,9 @@ def to_network_input(images: Tensor, size: int) -> Tensor:
     """(M, S, S, 3) uint8 -> (M, 3, size, size) ImageNet-normalised float32."""
     x = images.permute(0, 3, 1, 2).float() / 255.0
     if x.shape[-1] != size:
-        x = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", antialias=True,
-                                            align_corners=False)
+        x = torch.nn.functional.interpolate(
+            x, size=(size, size), mode="bilinear", antialias=True, align_corners=False
+        )
     return normalise_images(x)
 
 
@@ -95,7 +104,9 @@ def to_network_input(images: Tensor, size: int) -> Tensor:
 def cache_trunk(bank: SequenceBank, trunk, size: int, batch: int = 64, progress=None) -> None:
     """Run the frozen trunk once over every image and keep its activations in float16."""
     outs = []
-    task = progress.add_task("caching frozen features", total=len(bank.images)) if progress else None
+    task = (
+        progress.add_task("caching frozen features", total=len(bank.images)) if progress else None
+    )
     for start in range(0, len(bank.images), batch):
         x = to_network_input(bank.images[start : start + batch], size)
         outs.append(trunk(x).half())

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from relpose_cli.geometry.rotations import geodesic_distance
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.log import logger
+from relpose_cli.model.regression import RegressionModel, regression_loss, save_regression
 from relpose_cli.model.relpose import RelPoseModel
 from relpose_cli.model.weights import read_checkpoint, save_checkpoint
 from relpose_cli.train.data import SequenceBank, to_network_input
@@ -49,14 +50,25 @@ class TrainConfig:
 
 
 class TrainStep(nn.Module):
-    """One loss evaluation as a module, so DDP can wrap it."""
+    """One loss evaluation as a module, so DDP can wrap it.
 
-    def __init__(self, model: RelPoseModel) -> None:
+    RelPose models get the NLL over candidate rotations; the regression baseline
+    (`--model regression`) the geodesic error of its predicted R_j_from_i.
+    """
+
+    def __init__(self, model: RelPoseModel | RegressionModel) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, trunk_acts: Tensor, R: Tensor, seq_views: int, candidates: int,
-                grid: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    def forward(
+        self,
+        trunk_acts: Tensor,
+        R: Tensor,
+        seq_views: int,
+        candidates: int,
+        grid: Tensor,
+        generator: torch.Generator,
+    ) -> tuple[Tensor, Tensor]:
         m = self.model
         feats = m.features_from_map(m.backbone.tail(trunk_acts.float()))  # (B·V, D)
         B = feats.shape[0] // seq_views
@@ -66,6 +78,9 @@ class TrainStep(nn.Module):
         gi = idx[:, ii[off]].reshape(-1)
         gj = idx[:, jj[off]].reshape(-1)
         R_rel = R[gj] @ R[gi].transpose(-1, -2)  # R_j_from_i
+        if isinstance(m, RegressionModel):
+            pred = m.predict(feats[gi], feats[gj])
+            return regression_loss(pred, R_rel), pred.detach()
         cands = candidate_rotations(R_rel, grid, candidates, generator)
         energies = m.energies(feats[gi], feats[gj], cands)
         return nll_loss(energies), energies.detach()
@@ -87,8 +102,9 @@ def init_distributed() -> bool:
 
 
 @torch.no_grad()
-def evaluate_pairs(model: RelPoseModel, bank: SequenceBank, n_pairs: int, grid: Tensor,
-                   seed: int = 0) -> dict:
+def evaluate_pairs(
+    model: RelPoseModel, bank: SequenceBank, n_pairs: int, grid: Tensor, seed: int = 0
+) -> dict:
     """Top-1 accuracy of pairwise argmax over `grid` on random view pairs of `bank`."""
     model.eval()
     g = torch.Generator().manual_seed(seed)
@@ -105,22 +121,26 @@ def evaluate_pairs(model: RelPoseModel, bank: SequenceBank, n_pairs: int, grid: 
         feats = model.features_from_map(model.backbone.tail(bank.trunk[ids].float()))
     else:
         feats = model.encode(to_network_input(bank.images[ids], model.image_size))
-    q = model.query_embedding(grid)
+    regression = isinstance(model, RegressionModel)
+    q = None if regression else model.query_embedding(grid)
     errs, nll = [], []
     for a, b in pairs:
         fa, fb = feats[where[a]][None], feats[where[b]][None]
-        e = model.head(model.pair_embedding(fa, fb), q)[0]
         R_rel = bank.R[b] @ bank.R[a].T
-        best = grid[e.argmax()]
+        if regression:
+            best = model.predict(fa, fb)[0]
+        else:
+            e = model.head(model.pair_embedding(fa, fb), q)[0]
+            best = grid[e.argmax()]
+            gt_index = int((grid.reshape(-1, 9) @ R_rel.reshape(9)).argmax())
+            nll.append(float(-torch.log_softmax(e, 0)[gt_index]))
         errs.append(float(geodesic_distance(best, R_rel)) * 180 / math.pi)
-        gt_index = int((grid.reshape(-1, 9) @ R_rel.reshape(9)).argmax())
-        nll.append(float(-torch.log_softmax(e, 0)[gt_index]))
     errs_t = torch.tensor(errs)
     return {
         "acc15": float((errs_t < 15).float().mean()),
         "acc30": float((errs_t < 30).float().mean()),
         "median_err": float(errs_t.median()),
-        "nll": sum(nll) / len(nll),
+        "nll": sum(nll) / len(nll) if nll else float("nan"),
     }
 
 
@@ -139,9 +159,16 @@ def _schedule_lr(step: int, done: float, cfg: TrainConfig) -> float:
     return 0.5 * (1 + math.cos(math.pi * done)) * 0.95 + 0.05
 
 
-def train(model: RelPoseModel, train_bank: SequenceBank, val_bank: SequenceBank | None,
-          out_dir: str | Path, cfg: TrainConfig, resume: str | Path | None = None,
-          meta: dict | None = None, progress=None) -> Path:
+def train(
+    model: RelPoseModel | RegressionModel,
+    train_bank: SequenceBank,
+    val_bank: SequenceBank | None,
+    out_dir: str | Path,
+    cfg: TrainConfig,
+    resume: str | Path | None = None,
+    meta: dict | None = None,
+    progress=None,
+) -> Path:
     """Train `model` in place; write `last.pt`, `best.pt`, `log.csv` under `out_dir`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -179,8 +206,18 @@ def train(model: RelPoseModel, train_bank: SequenceBank, val_bank: SequenceBank 
         runner = nn.parallel.DistributedDataParallel(runner)
     log_path = out / "log.csv"
     new_log = not log_path.exists() or not resume
-    fields = ["step", "elapsed_s", "loss", "candidates", "lr", "pairs_per_s",
-              "val_acc15", "val_acc30", "val_median_err", "val_nll"]
+    fields = [
+        "step",
+        "elapsed_s",
+        "loss",
+        "candidates",
+        "lr",
+        "pairs_per_s",
+        "val_acc15",
+        "val_acc30",
+        "val_median_err",
+        "val_nll",
+    ]
     logf = open(log_path, "w" if new_log else "a", newline="")
     writer = csv.DictWriter(logf, fieldnames=fields)
     if new_log:
@@ -189,15 +226,29 @@ def train(model: RelPoseModel, train_bank: SequenceBank, val_bank: SequenceBank 
     S = train_bank.num_sequences
     views_per_seq = int((train_bank.seq == 0).sum())
     V = min(cfg.views, views_per_seq)
-    task = progress.add_task("training", total=cfg.steps, completed=step) if progress and rank == 0 else None
+    task = (
+        progress.add_task("training", total=cfg.steps, completed=step)
+        if progress and rank == 0
+        else None
+    )
     run_meta = dict(meta or {}, train_config=asdict(cfg), world_size=world)
     ema_loss, t_last, pairs_done = None, time.time(), 0
 
     def checkpoint(name: str) -> None:
-        if rank == 0:
-            save_checkpoint(model, out / name, meta=dict(run_meta, steps=step),
-                            extra={"optimizer": opt.state_dict(), "step": step, "best": best,
-                                   "elapsed": elapsed0 + time.time() - t_start})
+        if rank == 0 and isinstance(model, RegressionModel):
+            save_regression(model, out / name, meta=dict(run_meta, steps=step))
+        elif rank == 0:
+            save_checkpoint(
+                model,
+                out / name,
+                meta=dict(run_meta, steps=step),
+                extra={
+                    "optimizer": opt.state_dict(),
+                    "step": step,
+                    "best": best,
+                    "elapsed": elapsed0 + time.time() - t_start,
+                },
+            )
 
     while step < cfg.steps:
         if cfg.time_limit_min and (elapsed0 + time.time() - t_start) > cfg.time_limit_min * 60:
@@ -226,18 +277,29 @@ def train(model: RelPoseModel, train_bank: SequenceBank, val_bank: SequenceBank 
         loss_value = float(loss.detach())
         ema_loss = loss_value if ema_loss is None else 0.98 * ema_loss + 0.02 * loss_value
         if task is not None:
-            progress.update(task, completed=step, description=f"training (loss {ema_loss:.3f}, K={k})")
+            progress.update(
+                task, completed=step, description=f"training (loss {ema_loss:.3f}, K={k})"
+            )
         row = None
         if step % 50 == 0 and rank == 0:
             now = time.time()
-            row = {"step": step, "elapsed_s": round(elapsed0 + now - t_start, 1),
-                   "loss": round(ema_loss, 4), "candidates": k, "lr": opt.param_groups[1]["lr"],
-                   "pairs_per_s": round(pairs_done * world / (now - t_last), 1)}
+            row = {
+                "step": step,
+                "elapsed_s": round(elapsed0 + now - t_start, 1),
+                "loss": round(ema_loss, 4),
+                "candidates": k,
+                "lr": opt.param_groups[1]["lr"],
+                "pairs_per_s": round(pairs_done * world / (now - t_last), 1),
+            }
             t_last, pairs_done = now, 0
         if val_bank is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
             metrics = evaluate_pairs(model, val_bank, cfg.val_pairs, eval_grid, seed=1)
-            row = row or {"step": step, "elapsed_s": round(elapsed0 + time.time() - t_start, 1),
-                          "loss": round(ema_loss, 4), "candidates": k}
+            row = row or {
+                "step": step,
+                "elapsed_s": round(elapsed0 + time.time() - t_start, 1),
+                "loss": round(ema_loss, 4),
+                "candidates": k,
+            }
             row.update({f"val_{key}": round(v, 4) for key, v in metrics.items()})
             logger.info("step %d: %s", step, metrics)
             if metrics["acc30"] + metrics["acc15"] > best:

@@ -1,0 +1,157 @@
+"""Training: the loss, candidate sets, a 2-process torchrun smoke run, and resuming."""
+
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from relpose_cli.geometry.rotations import geodesic_distance, random_rotations
+from relpose_cli.geometry.so3_grid import healpix_grid
+from relpose_cli.model.weights import load_model, read_checkpoint
+from relpose_cli.train.loss import candidate_rotations, nll_loss
+
+
+def test_candidates_put_ground_truth_first_and_keep_grid_geometry():
+    grid = healpix_grid(1)
+    R_gt = random_rotations(4, torch.Generator().manual_seed(0))
+    full = candidate_rotations(R_gt, grid, k=len(grid))
+    assert full.shape == (4, len(grid), 3, 3)
+    assert torch.allclose(full[:, 0], R_gt, atol=1e-5)
+    # a rigid rotation of the grid keeps every pairwise distance
+    d0 = geodesic_distance(grid[0].expand(len(grid), 3, 3), grid)
+    d1 = geodesic_distance(full[2, 0].expand(len(grid), 3, 3), full[2])
+    assert torch.allclose(d0, d1, atol=1e-3)
+    sub = candidate_rotations(R_gt, grid, k=16, generator=torch.Generator().manual_seed(1))
+    assert sub.shape == (4, 16, 3, 3) and torch.allclose(sub[:, 0], R_gt, atol=1e-5)
+
+
+def test_nll_loss_is_minus_log_softmax_of_first_column():
+    e = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    expected = -(torch.log_softmax(e, -1)[:, 0]).mean()
+    assert torch.isclose(nll_loss(e), expected)
+    assert float(nll_loss(torch.tensor([[0.0] * 8]))) == pytest.approx(np.log(8))
+
+
+@pytest.fixture
+def tiny_cache(tmp_path):
+    """A render-cache folder with random content: 8 sequences of 4 views at 32 px."""
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "cache"
+    folder.mkdir()
+    R = random_rotations(32, torch.Generator().manual_seed(0)).numpy().reshape(8, 4, 3, 3)
+    np.savez_compressed(
+        folder / "shard_00000.npz",
+        images=rng.integers(0, 255, (8, 4, 32, 32, 3), dtype=np.uint8),
+        rotations=R.astype(np.float32),
+        categories=np.array(["box"] * 8),
+        symmetry=np.array(["none"] * 8),
+    )
+    return folder
+
+
+def _train_args(cache, out, steps):
+    return [
+        "train",
+        str(cache),
+        "--out",
+        str(out),
+        "--tiny",
+        "--steps",
+        str(steps),
+        "--batch-sequences",
+        "2",
+        "--views",
+        "3",
+        "--candidates",
+        "16",
+        "--candidates-final",
+        "32",
+        "--val-data",
+        str(cache),
+        "--val-every",
+        "2",
+        "--val-pairs",
+        "4",
+        "--ckpt-every",
+        "2",
+        "--threads",
+        "1",
+        "--quiet",
+    ]
+
+
+def test_torchrun_two_processes_then_resume(tiny_cache, tmp_path):
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "relpose_cli",
+        *_train_args(tiny_cache, out, 4),
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    ck = read_checkpoint(out / "last.pt")
+    assert ck["extra"]["step"] == 4 and ck["meta"]["world_size"] == 2
+    assert (out / "curve.png").stat().st_size > 0
+    load_model(out / "last.pt")  # loads strictly as a model
+
+    # resume in one process: continues from step 4 to 6 and appends to the log
+    cmd = [
+        sys.executable,
+        "-m",
+        "relpose_cli",
+        *_train_args(tiny_cache, out, 6),
+        "--resume",
+        str(out / "last.pt"),
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert read_checkpoint(out / "last.pt")["extra"]["step"] == 6
+    steps = [int(r["step"]) for r in csv.DictReader(open(out / "log.csv"))]
+    assert max(steps) == 6 and min(steps) <= 4
+
+
+def test_train_help_documents_every_option():
+    from typer.testing import CliRunner
+
+    from relpose_cli.cli.app import app
+
+    res = CliRunner().invoke(app, ["train", "--help"], env={"COLUMNS": "200"})
+    assert res.exit_code == 0
+    for opt in ("--val-data", "--steps", "--candidates", "--resume", "--time-limit", "--tiny"):
+        assert opt in res.output
+
+
+def test_train_missing_data_is_one_line_error(tmp_path):
+    from typer.testing import CliRunner
+
+    from relpose_cli.cli.app import app
+
+    res = CliRunner().invoke(app, ["train", str(tmp_path / "nope")])
+    assert res.exit_code == 2 and "not found" in res.output and "Traceback" not in res.output
+
+
+def test_regression_baseline_trains_and_loads(tiny_cache, tmp_path):
+    from relpose_cli.model.regression import load_regression
+
+    out = tmp_path / "reg"
+    cmd = [
+        sys.executable,
+        "-m",
+        "relpose_cli",
+        *_train_args(tiny_cache, out, 2),
+        "--model",
+        "regression",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    model = load_regression(out / "last.pt")
+    assert model.predict(torch.randn(2, 320), torch.randn(2, 320)).shape == (2, 3, 3)
