@@ -87,6 +87,63 @@ def multimodal_share(model, bank: SequenceBank, grid, n: int, symmetric: bool) -
     return multi / len(pairs), len(pairs)
 
 
+def real_photo_plots(model, sets: list[Path], out: Path) -> list[Path]:
+    """Pairwise plots for two pairs of each real photo set (crops from its boxes or masks)."""
+    from relpose_cli.data.folder import load_crops, load_photo_set
+    from relpose_cli.data.images import to_tensor
+    from relpose_cli.export.distribution_plot import plot_distribution
+    from relpose_cli.geometry.so3_grid import uniform_samples
+
+    written = []
+    rots = uniform_samples(50000, torch.Generator().manual_seed(0))
+    for folder in sets:
+        photos = load_photo_set(folder)
+        crops = load_crops(photos, model.image_size)
+        with torch.no_grad():
+            feats = model.encode(to_tensor([c.image for c in crops]))
+        n = len(crops)
+        for a, b in ((0, 1), (0, n // 2)):
+            dist = pair_distribution(model, feats[a], feats[b], rots)
+            path = out / f"real_{folder.name}_{a}_{b}.png"
+            plot_distribution(
+                rots,
+                dist.probs,
+                path,
+                images=(crops[a].image, crops[b].image),
+                title=f"{folder.name}: {crops[a].name} → {crops[b].name}",
+            )
+            written.append(path)
+    return written
+
+
+@torch.no_grad()
+def synthetic_plots(model, bank: SequenceBank, out: Path, grid) -> list[Path]:
+    """Pairwise plots with ground truth for one symmetric and one asymmetric held-out sequence."""
+    from relpose_cli.export.distribution_plot import plot_distribution
+
+    written = []
+    for symmetric in (True, False):
+        seqs = [s for s in range(bank.num_sequences) if bool(bank.symmetric[s]) == symmetric]
+        if not seqs:
+            continue
+        views = bank.views_of(seqs[0])
+        a, b = int(views[0]), int(views[2])
+        feats = model.features_from_map(model.backbone.tail(bank.trunk[[a, b]].float()))
+        dist = pair_distribution(model, feats[0], feats[1], grid)
+        kind = "symmetric" if symmetric else "asymmetric"
+        path = out / f"synthetic_{kind}.png"
+        plot_distribution(
+            grid,
+            dist.probs,
+            path,
+            gt=bank.R[b] @ bank.R[a].T,
+            images=(bank.images[a].numpy(), bank.images[b].numpy()),
+            title=f"held-out {bank.categories[seqs[0]]} ({kind})",
+        )
+        written.append(path)
+    return written
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", required=True)
@@ -96,6 +153,7 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=300)
     ap.add_argument("--out", default="docs/model_card")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--photos", nargs="*", default=[], help="real photo set folders to plot")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -132,6 +190,8 @@ def main() -> None:
             "asymmetric_pairs": n_asym,
         }
         results[name] = rows
+        if name == "held-out objects":
+            synthetic_plots(model, bank, out, grid)
         print(f"## {name} ({bank.num_sequences} sequences, {len(band)} band)")
         print("| subset | Acc@15 | Acc@30 | median error (°) |")
         print("|---|---|---|---|")
@@ -143,6 +203,7 @@ def main() -> None:
             f"{n_sym} pairs, asymmetric {asym:.2f} of {n_asym}\n"
         )
     (out / "metrics.json").write_text(json.dumps(results, indent=2))
+    real_photo_plots(model, [Path(p) for p in args.photos], out)
 
 
 if __name__ == "__main__":
