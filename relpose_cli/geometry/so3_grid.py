@@ -10,7 +10,6 @@ from __future__ import annotations
 import functools
 import math
 
-import healpy
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
@@ -26,6 +25,8 @@ def healpix_grid_size(level: int) -> int:
 
 @functools.lru_cache(maxsize=4)
 def _healpix_grid_np(level: int) -> np.ndarray:
+    import healpy  # imported here: it pulls matplotlib, which `relpose --help` should not pay for
+
     nside = 2**level
     npix = healpy.nside2npix(nside)
     theta, phi = healpy.pix2ang(nside, np.arange(npix))
