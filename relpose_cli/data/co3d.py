@@ -115,10 +115,10 @@ class SequenceDataset(Protocol):
         ...
 
 
-def crop_frame(seq: Sequence, index: int, size: int) -> np.ndarray:
-    """Read frame `index` of a file-backed sequence and cut its crop -> (size, size, 3) uint8.
+def frame_image_and_box(seq: Sequence, index: int) -> tuple[np.ndarray, tuple | None]:
+    """Read frame `index` of a file-backed sequence -> (image (H, W, 3) uint8, object box or None).
 
-    Box priority: seq.boxes, then the mask (pixels > 0.4), then the whole image.
+    Box priority: seq.boxes, then the mask (pixels > 0.4); None means the whole image.
     """
     path = seq.image_paths[index]
     image = read_image(path)
@@ -133,7 +133,13 @@ def crop_frame(seq: Sequence, index: int, size: int) -> np.ndarray:
                 box = mask_box(mask)
             else:
                 logger.warning("mask %s does not match image size; using the whole image", mpath)
-    crop, _ = make_crop(image, box, size, name=str(path))
+    return image, box
+
+
+def crop_frame(seq: Sequence, index: int, size: int) -> np.ndarray:
+    """Read frame `index` of a file-backed sequence and cut its crop -> (size, size, 3) uint8."""
+    image, box = frame_image_and_box(seq, index)
+    crop, _ = make_crop(image, box, size, name=str(seq.image_paths[index]))
     return crop
 
 

@@ -236,28 +236,13 @@ def _file_frame(seq: Sequence, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
     Box priority as in `relpose_cli.data.co3d.crop_frame`: seq.boxes, the mask, the whole image.
     """
-    from relpose_cli.data.images import (
-        check_box,
-        mask_box,
-        read_image,
-        read_mask,
-        square_box,
-        whole_image_box,
-    )
+    from relpose_cli.data.co3d import frame_image_and_box
+    from relpose_cli.data.images import check_box, square_box, whole_image_box
 
-    path = Path(seq.image_paths[i])
-    image = read_image(path)
+    image, box = frame_image_and_box(seq, i)
     h, w = image.shape[:2]
-    box = None
-    if seq.boxes is not None:
-        box = tuple(float(v) for v in seq.boxes[i])
-    elif seq.mask_paths is not None and seq.mask_paths[i] is not None:
-        mpath = Path(seq.mask_paths[i])  # type: ignore[arg-type]
-        if mpath.is_file():
-            mask = read_mask(mpath)
-            if mask.shape[:2] == image.shape[:2]:
-                box = mask_box(mask)
-    sq = whole_image_box(w, h) if box is None else square_box(check_box(box, w, h, str(path)))
+    path = str(seq.image_paths[i])
+    sq = whole_image_box(w, h) if box is None else square_box(check_box(box, w, h, path))
     return image, np.asarray(sq, dtype=np.float64), _frame_K(seq, i, w, h)
 
 
