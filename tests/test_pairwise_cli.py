@@ -65,7 +65,10 @@ def test_pairwise_json_plot_and_rotations(tmp_path, weights):
         assert im.size[0] > 100
 
 
-@pytest.mark.parametrize("case", ["missing", "not_image", "same", "bad_weights", "bad_rotations"])
+@pytest.mark.parametrize(
+    "case",
+    ["missing", "not_image", "same", "bad_weights", "bad_rotations", "bad_box", "box_outside"],
+)
 def test_pairwise_bad_input(tmp_path, weights, case):
     a, b = _two_images()
     args = [str(a), str(b), "--weights", str(weights), "--samples", "100"]
@@ -79,6 +82,10 @@ def test_pairwise_bad_input(tmp_path, weights, case):
     elif case == "bad_weights":
         (tmp_path / "w.pt").write_bytes(b"\x00garbage")
         args[3] = str(tmp_path / "w.pt")
+    elif case == "bad_box":
+        args += ["--box1", "1,2,3"]
+    elif case == "box_outside":
+        args += ["--box2", "5000,5000,6000,6000"]
     elif case == "bad_rotations":
         np.save(tmp_path / "r.npy", np.ones((2, 3)))
         args += ["--rotations", str(tmp_path / "r.npy")]

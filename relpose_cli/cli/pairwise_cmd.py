@@ -35,11 +35,25 @@ def _load_rotation_file(path: Path, what: str) -> torch.Tensor:
     return torch.from_numpy(arr).float()
 
 
-def _crop(path: Path, size: int):
+def _parse_box(text: str | None, option: str) -> tuple[float, float, float, float] | None:
+    """'x1,y1,x2,y2' in pixels -> a box tuple (None stays None)."""
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 4:
+        raise RelposeError(f"{option} must be x1,y1,x2,y2 in pixels, got {text!r}")
+    return tuple(values)  # type: ignore[return-value]
+
+
+def _crop(path: Path, size: int, box: tuple[float, float, float, float] | None = None):
+    """The network crop of one photo: square box × 1.15 around `box`, or the whole image."""
     from relpose_cli.data.images import make_crop, read_image
 
     image = read_image(path)
-    crop, _ = make_crop(image, None, size, name=path.name)
+    crop, _ = make_crop(image, box, size, name=path.name)
     return crop
 
 
@@ -70,6 +84,12 @@ def command(
         Path | None,
         typer.Option(help="Score these rotations (Q,3,3) R_2_from_1 (.npy); results go to --json."),
     ] = None,
+    box1: Annotated[
+        str | None, typer.Option(help="Object box in image 1, x1,y1,x2,y2 pixels (default: whole).")
+    ] = None,
+    box2: Annotated[
+        str | None, typer.Option(help="Object box in image 2, x1,y1,x2,y2 pixels (default: whole).")
+    ] = None,
     top: Annotated[int, typer.Option(help="Modes to list.")] = 5,
     nms: Annotated[float, typer.Option(help="Non-maximum suppression radius in degrees.")] = 15.0,
     seed: Annotated[int, typer.Option(help="Seed of the random rotations.")] = 0,
@@ -92,7 +112,8 @@ def command(
     gt_R = _load_rotation_file(gt, "--gt")[0] if gt else None
     query = _load_rotation_file(rotations, "--rotations") if rotations else None
     model = load_model(weights)
-    crops = [_crop(image1, model.image_size), _crop(image2, model.image_size)]
+    boxes = (_parse_box(box1, "--box1"), _parse_box(box2, "--box2"))
+    crops = [_crop(image1, model.image_size, boxes[0]), _crop(image2, model.image_size, boxes[1])]
     from relpose_cli.data.images import to_tensor
 
     with torch.no_grad():
