@@ -42,3 +42,17 @@ def test_super_fibonacci_uniform_any_size():
         assert f.shape == (n, 3, 3)
         assert abs(float(f.diagonal(dim1=-2, dim2=-1).sum(-1).mean())) < 0.05
     assert _nn_spread(super_fibonacci(3000)) < 0.15
+
+
+def test_healpix_cache_matches_healpy(tmp_path, monkeypatch):
+    from relpose_cli.geometry import so3_grid
+
+    monkeypatch.setenv("RELPOSE_CACHE", str(tmp_path))
+    so3_grid._healpix_grid_np.cache_clear()
+    first = so3_grid._healpix_grid_np(1)  # computed with healpy, then cached
+    assert (tmp_path / "so3_healpix_level1.npy").is_file()
+    so3_grid._healpix_grid_np.cache_clear()
+    again = so3_grid._healpix_grid_np(1)  # read back from the cache
+    assert (again == first).all()
+    assert (so3_grid._compute_healpix_grid(1) == first).all()
+    so3_grid._healpix_grid_np.cache_clear()

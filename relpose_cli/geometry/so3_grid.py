@@ -9,13 +9,17 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 from torch import Tensor
 
+from relpose_cli.errors import RelposeError
 from relpose_cli.geometry.rotations import quaternion_to_matrix, random_rotations
+from relpose_cli.io import atomic_path
 
 
 def healpix_grid_size(level: int) -> int:
@@ -23,8 +27,11 @@ def healpix_grid_size(level: int) -> int:
     return 72 * 8**level
 
 
-@functools.lru_cache(maxsize=4)
-def _healpix_grid_np(level: int) -> np.ndarray:
+def _cache_dir() -> Path:
+    return Path(os.environ.get("RELPOSE_CACHE", Path.home() / ".cache" / "relpose"))
+
+
+def _compute_healpix_grid(level: int) -> np.ndarray:
     import healpy  # imported here: it pulls matplotlib, which `relpose --help` should not pay for
 
     nside = 2**level
@@ -41,6 +48,28 @@ def _healpix_grid_np(level: int) -> np.ndarray:
         -1,
     )
     return Rotation.from_euler("ZYZ", angles).as_matrix()
+
+
+@functools.lru_cache(maxsize=4)
+def _healpix_grid_np(level: int) -> np.ndarray:
+    """The grid from healpy, kept as .npy in the user cache: importing healpy costs ~1 s a run."""
+    path = _cache_dir() / f"so3_healpix_level{level}.npy"
+    size = healpix_grid_size(level)
+    try:
+        grid = np.load(path)
+        if grid.shape == (size, 3, 3):
+            return grid
+    except (OSError, ValueError):
+        pass
+    grid = _compute_healpix_grid(level)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.save(f, grid)
+    except (OSError, RelposeError):
+        pass  # a read-only home only costs the recomputation
+    return grid
 
 
 def healpix_grid(level: int, dtype: torch.dtype = torch.float32) -> Tensor:
