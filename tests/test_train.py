@@ -83,37 +83,26 @@ def _train_args(cache, out, steps):
     ]
 
 
-def test_torchrun_two_processes_then_resume(tiny_cache, tmp_path):
-    out = tmp_path / "run"
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--standalone",
-        "--nproc_per_node",
-        "2",
-        "-m",
-        "relpose_cli",
-        *_train_args(tiny_cache, out, 4),
-    ]
+def _run(*args: str, launcher: tuple[str, ...] = ()) -> None:
+    """Run `python [launcher] -m relpose_cli ARGS` and fail the test with its stderr if it fails."""
+    cmd = [sys.executable, *launcher, "-m", "relpose_cli", *args]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
+
+
+TORCHRUN_2 = ("-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2")
+
+
+def test_torchrun_two_processes_then_resume(tiny_cache, tmp_path):
+    out = tmp_path / "run"
+    _run(*_train_args(tiny_cache, out, 4), launcher=TORCHRUN_2)
     ck = read_checkpoint(out / "last.pt")
     assert ck["extra"]["step"] == 4 and ck["meta"]["world_size"] == 2
     assert (out / "curve.png").stat().st_size > 0
     load_model(out / "last.pt")  # loads strictly as a model
 
     # resume in one process: continues from step 4 to 6 and appends to the log
-    cmd = [
-        sys.executable,
-        "-m",
-        "relpose_cli",
-        *_train_args(tiny_cache, out, 6),
-        "--resume",
-        str(out / "last.pt"),
-    ]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr[-2000:]
+    _run(*_train_args(tiny_cache, out, 6), "--resume", str(out / "last.pt"))
     assert read_checkpoint(out / "last.pt")["extra"]["step"] == 6
     steps = [int(r["step"]) for r in csv.DictReader(open(out / "log.csv"))]
     assert max(steps) == 6 and min(steps) <= 4
@@ -143,15 +132,6 @@ def test_regression_baseline_trains_and_loads(tiny_cache, tmp_path):
     from relpose_cli.model.regression import load_regression
 
     out = tmp_path / "reg"
-    cmd = [
-        sys.executable,
-        "-m",
-        "relpose_cli",
-        *_train_args(tiny_cache, out, 2),
-        "--model",
-        "regression",
-    ]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr[-2000:]
+    _run(*_train_args(tiny_cache, out, 2), "--model", "regression")
     model = load_regression(out / "last.pt")
     assert model.predict(torch.randn(2, 320), torch.randn(2, 320)).shape == (2, 3, 3)
