@@ -12,6 +12,11 @@ the same views), it prints
   learned solve).
 
     nice -n 15 python bench/hybrid.py --objects 8 --views 20 --sparse 5
+
+With `--split test --ns 3,5,10,20 --colmap` it is the acceptance benchmark instead: held-out
+test objects, evenly spaced subsets of each turntable (N = 20 is every view, N = 3 is 120°
+apart), and COLMAP (pycolmap: SIFT, exhaustive matching, incremental mapping; unregistered
+images count as the identity) on the same full frames beside learned-only and hybrid.
 """
 
 from __future__ import annotations
@@ -116,6 +121,10 @@ def main() -> None:
     ap.add_argument("--model", default="auto", help="checkpoint path, 'auto' (bundled) or 'none'")
     ap.add_argument("--weights", default="0.3,1,3", help="λ values for hybrid")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--split", default="val", choices=["val", "test"],
+                    help="objects: val (where λ is tuned) or the held-out test split")
+    ap.add_argument("--ns", default="", help="also evenly spaced subsets of these sizes (3,5,10)")
+    ap.add_argument("--colmap", action="store_true", help="add COLMAP on the full frames")
     ap.add_argument(
         "--source",
         default="all",
@@ -139,7 +148,7 @@ def main() -> None:
     from relpose_cli.inference.pipeline import build_scorer
 
     weights = [float(w) for w in args.weights.split(",")]
-    val = list_objects()["val"]
+    val = list_objects()[args.split]
     if args.source != "all":
         val = [o for o in val if (o.source == "procedural") == (args.source == "procedural")]
     rng = np.random.default_rng(args.seed)
@@ -165,12 +174,19 @@ def main() -> None:
             stats["errors"].append(geo._angle_deg(f.R, R_gt[j] @ R_gt[i].T))
         sparse = sorted(rng.choice(n, size=args.sparse, replace=False).tolist())
         subsets = {"dense": list(range(n)), "sparse": sparse}
+        for size in [int(x) for x in args.ns.split(",") if x]:
+            subsets[f"N={size}"] = np.linspace(0, n, size, endpoint=False).astype(int).tolist()
         crops = crops_for_model(frames, boxes, model.image_size) if model is not None else None
         for name, idx in subsets.items():
             fac = subset_factors(factors, idx)
             gt = R_gt[idx]
             only = geo.geometry_only_scorer(len(idx), grid, fac)
             add("geometry-only", name, acc(solve_scorer(only, fac), gt))
+            if args.colmap:
+                from relpose_cli.eval.colmap_baseline import colmap_rotations
+
+                R_colmap = colmap_rotations(frames[idx], None, args.seed)[0]
+                add("colmap", name, acc(R_colmap, gt))
             if model is None:
                 continue
             t0 = time.perf_counter()

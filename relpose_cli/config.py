@@ -21,6 +21,8 @@ class ModelConfig:
         layout without the last LeakyReLU.
     rotation_input: the convention of the rotation fed to the MLP. "opencv": R_2_from_1 = R2 R1ᵀ;
         "pytorch3d-row": the official R1ᵀR2 of raw CO3D rotations (= F R_1_from_2 F).
+    warp: add the sphere-proxy warp energy (`model/warp.py`): the mean similarity between each
+        cell of image 1's map and the cell of image 2's map it lands on under the rotation.
     trainable_from: index of the first EfficientNet block that is fine-tuned; earlier blocks are
         frozen (their activations can be cached during training).
     """
@@ -34,6 +36,7 @@ class ModelConfig:
     head_layout: str = "v2"
     rotation_input: str = "opencv"
     trainable_from: int = 11
+    warp: bool = False
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -48,7 +51,7 @@ class ModelConfig:
 
 
 PRESETS: dict[str, ModelConfig] = {
-    "lite0-synthetic": ModelConfig(),
+    "lite0-synthetic": ModelConfig(warp=True),
     "paper": ModelConfig(
         backbone="resnet50-aa", image_size=224, pair_encoder="concat", rotation_input="opencv"
     ),

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import importlib
+import sys
 from typing import Annotated
 
 import typer
 
 from relpose_cli import __version__
 
-app = typer.Typer(
+_app = typer.Typer(
     name="relpose",
     help="Camera rotations for a sparse, unordered set of photos of one object (RelPose).",
     no_args_is_help=True,
@@ -24,7 +25,7 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.callback()
+@_app.callback()
 def _root(
     version: Annotated[
         bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
@@ -33,15 +34,40 @@ def _root(
     """Recover camera rotations of 3-20 unordered photos of one object."""
 
 
-# Each subcommand module exposes either `command` (a function) or `app` (a Typer group).
-for _name in ("pairwise", "solve", "eval", "export", "train"):
-    _mod = importlib.import_module(f"relpose_cli.cli.{_name}_cmd")
-    if hasattr(_mod, "app"):
-        app.add_typer(_mod.app, name=_name)
-    else:
-        app.command(_name, help=_mod.command.__doc__)(_mod.command)
+SUBCOMMANDS = ("pairwise", "solve", "eval", "export", "train")
+_registered: set[str] = set()
+
+
+def _register(names: tuple[str, ...]) -> typer.Typer:
+    """Add the subcommands `names` to the app; each module exposes `command` or a Typer `app`."""
+    for name in names:
+        if name in _registered:
+            continue
+        mod = importlib.import_module(f"relpose_cli.cli.{name}_cmd")
+        if hasattr(mod, "app"):
+            _app.add_typer(mod.app, name=name)
+        else:
+            _app.command(name, help=mod.command.__doc__)(mod.command)
+        _registered.add(name)
+    return _app
+
+
+def _invoked(argv: list[str]) -> tuple[str, ...]:
+    """The one subcommand a command line runs, or all of them (for --help and mistakes).
+
+    Importing only that module keeps the other commands' imports out of its start-up time.
+    """
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return (first,) if first in SUBCOMMANDS else SUBCOMMANDS
+
+
+def __getattr__(name: str) -> typer.Typer:
+    """`from relpose_cli.cli.app import app` (tests, CliRunner) gets every subcommand."""
+    if name == "app":
+        return _register(SUBCOMMANDS)
+    raise AttributeError(name)
 
 
 def main() -> None:
     """Console-script entry point."""
-    app()
+    _register(_invoked(sys.argv[1:]))()

@@ -166,7 +166,7 @@ def command(
     if query is not None:
         with torch.no_grad():
             pair = model.pair_embedding(feats[:1], feats[1:])
-            e_q = model.head(pair, model.query_embedding(query))[0]
+            e_q = model.score(pair, model.query_embedding(query))[0]
         # log-probability density relative to the uniform measure, estimated with the samples
         log_z = torch.logsumexp(dist.energies, 0) - math.log(len(rots))
         result["rotations"] = [{"energy": float(e), "log_prob": float(e - log_z)} for e in e_q]

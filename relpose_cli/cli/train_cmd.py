@@ -83,7 +83,7 @@ def command(
 ) -> None:
     """Train the RelPose energy model by NLL over SO(3) (runs under torchrun for DDP)."""
     from relpose_cli.model.relpose import RelPoseModel
-    from relpose_cli.model.weights import load_model
+    from relpose_cli.model.weights import init_from
     from relpose_cli.train.curves import plot_learning_curve
     from relpose_cli.train.data import cache_trunk, load_render_cache
     from relpose_cli.train.trainer import TrainConfig, _rank_world, init_distributed, train
@@ -117,10 +117,12 @@ def command(
             ),
             pretrained_backbone=not tiny,
         )
-    elif init is not None:
-        model = load_model(init)
     else:
-        model = RelPoseModel(cfg_model, pretrained_backbone=not tiny)
+        model = RelPoseModel(cfg_model, pretrained_backbone=not tiny and init is None)
+        if init is not None:
+            fresh = init_from(model, init)
+            if fresh and rank == 0:
+                console.print(f"--init: new in this architecture: {', '.join(fresh)}")
     bank = load_render_cache(data, max_sequences)
     if world > 1:  # each rank trains on its own slice of the sequences
         bank = bank.subset(range(rank, bank.num_sequences, world))

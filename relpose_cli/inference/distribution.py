@@ -36,7 +36,7 @@ def pair_distribution(
     """Energies of `rotations` (Q, 3, 3) as R_2_from_1 for one pair of features (D,) -> softmax."""
     pair = model.pair_embedding(feat1[None], feat2[None])
     parts = [
-        model.head(pair, model.query_embedding(rotations[s : s + chunk]))[0]
+        model.score(pair, model.query_embedding(rotations[s : s + chunk]))[0]
         for s in range(0, len(rotations), chunk)
     ]
     energies = torch.cat(parts)

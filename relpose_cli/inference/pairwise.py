@@ -189,7 +189,7 @@ def compute_table(
             Rs = R if R.ndim == 3 else R[s : s + step]
             if pe is not None:
                 qe = model.query_embedding(Rs)
-                out.append(model.head(pe[sel], qe))
+                out.append(model.score(pe[sel], qe))
             else:
                 out.append(model.energies(features[ii[sel]], features[jj[sel]], Rs))
             done += len(sel) * q
@@ -211,7 +211,7 @@ def compute_table(
                 step = max(1, MAX_BATCH // idx.shape[1])
                 for s in range(0, len(pairs), step):
                     sel = allp[s : s + step]
-                    E[sel[:, None], idx[sel]] = model.head(pe[sel], qe_fine[idx[sel]])
+                    E[sel[:, None], idx[sel]] = model.score(pe[sel], qe_fine[idx[sel]])
                     done += len(sel) * idx.shape[1]
                     evals += len(sel) * idx.shape[1]
                     if progress is not None:
@@ -265,7 +265,7 @@ class ModelScorer:
         for s in range(0, Q, step):
             chunk = Rf[:, s : s + step]
             if self._pe is not None:
-                e = self.model.head(self._pe[i, j], self.model.query_embedding(chunk))
+                e = self.model.score(self._pe[i, j], self.model.query_embedding(chunk))
             else:
                 e = self.model.energies(self.features[i], self.features[j], chunk)
             out.append(e)

@@ -9,6 +9,7 @@ from torch import Tensor, nn
 from relpose_cli.config import ModelConfig
 from relpose_cli.model.backbone import build_backbone
 from relpose_cli.model.energy import EnergyHead
+from relpose_cli.model.warp import warp_matrix
 
 # diag(-1, -1, 1): PyTorch3D camera axes <-> OpenCV camera axes.
 _FLIP = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
@@ -47,6 +48,10 @@ class RelPoseModel(nn.Module):
         else:
             raise ValueError(f"unknown pair encoder {config.pair_encoder!r}")
         self.head = EnergyHead(pair_dim, config.hidden, config.num_bases, config.head_layout)
+        if config.warp:
+            if config.pair_encoder != "corr":
+                raise ValueError("the warp energy needs pair_encoder='corr'")
+            self.warp_scale = nn.Parameter(torch.tensor(10.0))
 
     # -- images -> features ------------------------------------------------------------------
     def features_from_map(self, fmap: Tensor) -> Tensor:
@@ -63,7 +68,11 @@ class RelPoseModel(nn.Module):
 
     # -- pairs -> energies -------------------------------------------------------------------
     def pair_embedding(self, feat_i: Tensor, feat_j: Tensor) -> Tensor:
-        """(P, D) features of images i and j -> (P, hidden) first-layer pair half."""
+        """(P, D) features of images i and j -> (P, E) pair half of the energy.
+
+        E = hidden (the first-layer pair half), followed with the warp energy by the
+        hw·hw correlation of the two maps.
+        """
         if self.config.pair_encoder == "concat":
             return self.head.embed_feature(torch.cat([feat_i, feat_j], -1))
         c = self.backbone.out_channels
@@ -71,17 +80,37 @@ class RelPoseModel(nn.Module):
         gi, si = feat_i[:, :c], feat_i[:, c:].reshape(len(feat_i), -1, hw)
         gj, sj = feat_j[:, :c], feat_j[:, c:].reshape(len(feat_j), -1, hw)
         corr = torch.einsum("pcm,pcn->pmn", si, sj).flatten(1)  # (P, hw·hw) cosine similarities
-        return self.head.embed_feature(torch.cat([gi, gj, corr], -1))
+        pe = self.head.embed_feature(torch.cat([gi, gj, corr], -1))
+        return torch.cat([pe, corr], -1) if self.config.warp else pe
 
     def query_embedding(self, R_j_from_i: Tensor) -> Tensor:
-        """Candidate rotations (..., 3, 3), OpenCV -> (..., hidden) first-layer rotation half."""
+        """Candidate rotations (..., 3, 3), OpenCV -> (..., E') rotation half of the energy.
+
+        E' = hidden (the first-layer rotation half), followed with the warp energy by the
+        flattened warp matrix of each rotation (`model/warp.py`).
+        """
+        R_in = R_j_from_i
         if self.config.rotation_input == "pytorch3d-row":
-            R_j_from_i = opencv_to_official_rotation(R_j_from_i)
-        return self.head.query_embedding(R_j_from_i)
+            R_in = opencv_to_official_rotation(R_j_from_i)
+        qe = self.head.query_embedding(R_in)
+        if not self.config.warp:
+            return qe
+        W = warp_matrix(R_j_from_i, self.map_size)
+        return torch.cat([qe, W.flatten(-2)], -1)
+
+    def score(self, pair: Tensor, query: Tensor) -> Tensor:
+        """Pair halves (P, E) and rotation halves (Q, E') or (P, Q, E') -> energies (P, Q)."""
+        h = self.config.hidden
+        energies = self.head(pair[:, :h], query[..., :h])
+        if self.config.warp:
+            corr, W = pair[:, h:], query[..., h:]
+            warp = corr @ W.T if W.ndim == 2 else torch.einsum("pn,pqn->pq", corr, W)
+            energies = energies + self.warp_scale * warp
+        return energies
 
     def energies(self, feat_i: Tensor, feat_j: Tensor, R_j_from_i: Tensor) -> Tensor:
         """Features (P, D) x2 and rotations (Q, 3, 3) or (P, Q, 3, 3) -> energies (P, Q)."""
-        return self.head(self.pair_embedding(feat_i, feat_j), self.query_embedding(R_j_from_i))
+        return self.score(self.pair_embedding(feat_i, feat_j), self.query_embedding(R_j_from_i))
 
     def forward(self, images_i: Tensor, images_j: Tensor, R_j_from_i: Tensor) -> Tensor:
         """Images (P, 3, S, S) x2, rotations (Q | P×Q, 3, 3) -> energies (P, Q)."""

@@ -98,6 +98,27 @@ def _load_strict(model: nn.Module, state: dict, path: Path) -> None:
     model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=True)
 
 
+def init_from(model: nn.Module, path: str | Path) -> list[str]:
+    """Copy the tensors of our checkpoint at `path` into `model`, for `relpose train --init`.
+
+    The architectures may differ by added modules (e.g. the warp energy): parameters the file
+    lacks keep their fresh values and are returned; any tensor of another shape, or any entry
+    the model does not have, is an error.
+    """
+    data = read_checkpoint(path)
+    if data.get("format") != FORMAT or "state_dict" not in data:
+        raise RelposeError(f"--init {path}: not a relpose checkpoint")
+    own = model.state_dict()
+    state = data["state_dict"]
+    unexpected = [k for k in state if k not in own]
+    wrong = [k for k in state if k in own and state[k].shape != own[k].shape]
+    if unexpected or wrong:
+        bad = (unexpected + wrong)[:3]
+        raise RelposeError(f"--init {path}: does not fit this architecture ({', '.join(bad)})")
+    model.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in state.items()}})
+    return [k for k in own if k not in state]
+
+
 def load_model(path: str | Path | None = None) -> RelPoseModel:
     """Load our checkpoint or an official RelPose one (auto-detected); None = the bundled model."""
     if path is None:

@@ -130,7 +130,7 @@ def evaluate_pairs(
         if regression:
             best = model.predict(fa, fb)[0]
         else:
-            e = model.head(model.pair_embedding(fa, fb), q)[0]
+            e = model.score(model.pair_embedding(fa, fb), q)[0]
             best = grid[e.argmax()]
             gt_index = int((grid.reshape(-1, 9) @ R_rel.reshape(9)).argmax())
             nll.append(float(-torch.log_softmax(e, 0)[gt_index]))

@@ -1,0 +1,59 @@
+"""Sphere-proxy warp: where each cell of image i's feature map lands in image j under a rotation.
+
+Object-centred cameras look at the object's centre, and the crop frames the object. Modelling
+the object as a sphere filling the crop (orthographic, normalised crop coordinates in [-1, 1],
+OpenCV axes: x right, y down, z forward), the front-surface point seen through cell m of image i
+is X = (x, y, -sqrt(r² - x² - y²)); under the relative rotation R_j_from_i it moves to R·X, which
+image j sees at (x', y') when it still faces that camera (z' < 0). The warp score of a rotation
+is the mean feature similarity between each cell and the place it lands, a geometric energy term
+that rewards rotations consistent with where image content went, and that the MLP would
+otherwise have to learn from data.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+RADIUS = 0.95  # sphere radius in crop units: the crop is the object's box x ~1.15
+
+
+def cell_centres(size: int) -> Tensor:
+    """Centres of a size x size grid of cells in normalised crop coordinates: (size², 2) (x, y)."""
+    c = (torch.arange(size, dtype=torch.float32) * 2 + 1) / size - 1
+    yy, xx = torch.meshgrid(c, c, indexing="ij")
+    return torch.stack([xx.reshape(-1), yy.reshape(-1)], -1)
+
+
+def warp_matrix(R: Tensor, size: int, radius: float = RADIUS) -> Tensor:
+    """Rotations (..., 3, 3) -> bilinear warp weights (..., size², size²) from cells of i to j.
+
+    Row m holds where cell m of image i lands among the cells of image j, scaled by how squarely
+    the point still faces camera j; rows of cells off the sphere, or turned away, are zero. Rows
+    are divided by the number of cells on the sphere, so a score is a mean similarity.
+    """
+    n = size * size
+    xy = cell_centres(size).to(R)
+    r2 = radius**2 - (xy**2).sum(-1)
+    on = r2 > 0
+    src = torch.cat([xy[on], -r2[on].sqrt()[:, None]], -1)  # (M, 3) front-surface points
+    X = torch.einsum("...ab,mb->...ma", R, src)  # (..., M, 3)
+    facing = (-X[..., 2] / radius).clamp(min=0)
+    g = (X[..., :2] + 1) * (size / 2) - 0.5  # continuous cell coordinates (col, row)
+    g0 = g.floor()
+    frac = g - g0
+    g0 = g0.long()
+    rows = torch.nonzero(on)[:, 0].to(R.device)
+    W = R.new_zeros(R.shape[:-2] + (n, n))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            cx, cy = g0[..., 0] + dx, g0[..., 1] + dy
+            wx = frac[..., 0] if dx else 1 - frac[..., 0]
+            wy = frac[..., 1] if dy else 1 - frac[..., 1]
+            w = wx * wy
+            inside = (cx >= 0) & (cx < size) & (cy >= 0) & (cy < size)
+            w = w * facing * inside / len(src)
+            col = (cy.clamp(0, size - 1) * size + cx.clamp(0, size - 1))
+            flat = rows * n + col  # (..., M) positions in the flattened (n, n) matrix
+            W = W.reshape(R.shape[:-2] + (n * n,)).scatter_add(-1, flat, w).reshape(W.shape)
+    return W
