@@ -14,9 +14,10 @@ the same views), it prints
     nice -n 15 python bench/hybrid.py --objects 8 --views 20 --sparse 5
 
 With `--split test --ns 3,5,10,20 --colmap` it is the acceptance benchmark instead: held-out
-test objects, evenly spaced subsets of each turntable (N = 20 is every view, N = 3 is 120°
-apart), and COLMAP (pycolmap: SIFT, exhaustive matching, incremental mapping; unregistered
-images count as the identity) on the same full frames beside learned-only and hybrid.
+test objects, evenly spaced subsets of each turntable in place of dense / sparse (N = 20 is
+every view, N = 3 is 120° apart), and COLMAP (pycolmap: SIFT, exhaustive matching, incremental
+mapping; unregistered images count as the identity) on the same full frames beside learned-only
+and hybrid.
 """
 
 from __future__ import annotations
@@ -123,7 +124,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--split", default="val", choices=["val", "test"],
                     help="objects: val (where λ is tuned) or the held-out test split")
-    ap.add_argument("--ns", default="", help="also evenly spaced subsets of these sizes (3,5,10)")
+    ap.add_argument("--ns", default="", help="evenly spaced subsets of these sizes (3,5,10,20)")
     ap.add_argument("--colmap", action="store_true", help="add COLMAP on the full frames")
     ap.add_argument(
         "--source",
@@ -174,8 +175,11 @@ def main() -> None:
             stats["errors"].append(geo._angle_deg(f.R, R_gt[j] @ R_gt[i].T))
         sparse = sorted(rng.choice(n, size=args.sparse, replace=False).tolist())
         subsets = {"dense": list(range(n)), "sparse": sparse}
-        for size in [int(x) for x in args.ns.split(",") if x]:
-            subsets[f"N={size}"] = np.linspace(0, n, size, endpoint=False).astype(int).tolist()
+        if args.ns:  # evenly spaced subsets instead of dense / sparse
+            subsets = {
+                f"N={size}": np.linspace(0, n, size, endpoint=False).astype(int).tolist()
+                for size in [int(x) for x in args.ns.split(",")]
+            }
         crops = crops_for_model(frames, boxes, model.image_size) if model is not None else None
         for name, idx in subsets.items():
             fac = subset_factors(factors, idx)
@@ -193,7 +197,7 @@ def main() -> None:
             with torch.no_grad():
                 base = build_scorer(model, crops[idx])
                 R_learned = solve_scorer(base, {})
-            if name == "dense":
+            if len(idx) == n:
                 t_learned.append(time.perf_counter() - t0)
             add("learned-only", name, acc(R_learned, gt))
             for w in weights:

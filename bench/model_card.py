@@ -49,6 +49,21 @@ def random_pairs(bank: SequenceBank, n: int, seed: int) -> list[tuple[int, int]]
     return pairs
 
 
+def by_baseline(errors: list[float], baselines: list[float]) -> dict:
+    """Accuracy of the same pairs grouped by their true relative rotation angle."""
+    e, b = torch.tensor(errors), torch.tensor(baselines)
+    rows = {}
+    for lo, hi in ((0, 45), (45, 90), (90, 181)):
+        sel = (b >= lo) & (b < hi)
+        if sel.any():
+            rows[f"baseline {lo}-{min(hi, 180)}° ({int(sel.sum())} pairs)"] = {
+                "acc15": float((e[sel] < 15).float().mean()),
+                "acc30": float((e[sel] < 30).float().mean()),
+                "median_err": float(e[sel].median()),
+            }
+    return rows
+
+
 def prior_rotation(train: SequenceBank, grid: torch.Tensor, n: int = 20000) -> torch.Tensor:
     """The grid rotation within 15° of the most training relative rotations."""
     rel = torch.stack([train.R[b] @ train.R[a].T for a, b in random_pairs(train, n, 0)])
@@ -171,7 +186,9 @@ def main() -> None:
         cache_trunk(bank, model.backbone.trunk, model.image_size)
         band = band_sequences(bank)
         sphere = [s for s in range(bank.num_sequences) if s not in set(band)]
-        rows = {"all": evaluate_pairs(model, bank, args.pairs, grid, seed=5)}
+        every = evaluate_pairs(model, bank, args.pairs, grid, seed=5, per_pair=True)
+        rows = {"all": {k: v for k, v in every.items() if k not in ("errors", "baselines")}}
+        rows.update(by_baseline(every["errors"], every["baselines"]))
         if band:
             rows["band"] = evaluate_pairs(model, bank.subset(band), args.pairs, grid, seed=6)
         if sphere:

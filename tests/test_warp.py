@@ -73,3 +73,13 @@ def test_init_from_a_checkpoint_without_warp_keeps_the_new_scale(tmp_path):
     assert init_from(new, tmp_path / "old.pt") == ["warp_scale"]
     key = "head.embed_query.weight"
     assert torch.allclose(new.state_dict()[key], old.state_dict()[key], atol=1e-3)
+
+
+def test_warp_energy_has_gradients_for_gradient_ascent():
+    cfg = ModelConfig(image_size=64, spatial_channels=8, hidden=32, warp=True)
+    torch.manual_seed(1)
+    model = RelPoseModel(cfg, pretrained_backbone=False).eval()
+    feats = model.encode(torch.randn(2, 3, 64, 64)).detach()
+    R = _roll(20.0)[None].clone().requires_grad_(True)
+    model.energies(feats[:1], feats[1:], R).sum().backward()
+    assert R.grad is not None and torch.isfinite(R.grad).all() and R.grad.abs().sum() > 0

@@ -31,7 +31,7 @@ def _check_parent(path: Path | None, what: str) -> None:
 
 def _validate(method: str, iterations: int | None, samples: int | None, distance: float,
               focal: float | None, grid_level: int, coarse_level: int | None,
-              geometry: str = "off", geometry_weight: float = 10.0) -> None:
+              geometry: str = "off", geometry_weight: float = 1.0) -> None:
     from relpose_cli.inference.geometry import check_mode
 
     check_mode(geometry)
@@ -188,7 +188,7 @@ def command(
     ] = "auto",
     geometry_weight: Annotated[
         float, typer.Option(help="Weight λ of the geometric factors (--geometry auto / only).")
-    ] = 10.0,  # = geometry.DEFAULT_WEIGHT (a literal: importing it at startup pulls cv2; tested)
+    ] = 1.0,  # = geometry.DEFAULT_WEIGHT (a literal: importing it at startup pulls cv2; tested)
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
     """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""

@@ -103,9 +103,17 @@ def init_distributed() -> bool:
 
 @torch.no_grad()
 def evaluate_pairs(
-    model: RelPoseModel, bank: SequenceBank, n_pairs: int, grid: Tensor, seed: int = 0
+    model: RelPoseModel,
+    bank: SequenceBank,
+    n_pairs: int,
+    grid: Tensor,
+    seed: int = 0,
+    per_pair: bool = False,
 ) -> dict:
-    """Top-1 accuracy of pairwise argmax over `grid` on random view pairs of `bank`."""
+    """Top-1 accuracy of pairwise argmax over `grid` on random view pairs of `bank`.
+
+    per_pair adds each pair's error and ground-truth rotation angle (the baseline), in degrees.
+    """
     model.eval()
     g = torch.Generator().manual_seed(seed)
     S = bank.num_sequences
@@ -136,12 +144,20 @@ def evaluate_pairs(
             nll.append(float(-torch.log_softmax(e, 0)[gt_index]))
         errs.append(float(geodesic_distance(best, R_rel)) * 180 / math.pi)
     errs_t = torch.tensor(errs)
-    return {
+    out = {
         "acc15": float((errs_t < 15).float().mean()),
         "acc30": float((errs_t < 30).float().mean()),
         "median_err": float(errs_t.median()),
         "nll": sum(nll) / len(nll) if nll else float("nan"),
     }
+    if per_pair:
+        eye = torch.eye(3)
+        out["errors"] = errs
+        out["baselines"] = [
+            float(geodesic_distance(bank.R[b] @ bank.R[a].T, eye)) * 180 / math.pi
+            for a, b in pairs
+        ]
+    return out
 
 
 def _progress(step: int, elapsed_s: float, cfg: TrainConfig) -> float:
