@@ -12,6 +12,8 @@ otherwise have to learn from data.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
@@ -25,6 +27,18 @@ def cell_centres(size: int) -> Tensor:
     return torch.stack([xx.reshape(-1), yy.reshape(-1)], -1)
 
 
+@functools.lru_cache(maxsize=8)
+def _sources(size: int, radius: float) -> tuple[Tensor, Tensor]:
+    """Front-surface points (M, 3) of the cells on the sphere, and those cells' indices (M,)."""
+    xy = cell_centres(size)
+    r2 = radius**2 - (xy**2).sum(-1)
+    on = r2 > 0
+    return torch.cat([xy[on], -r2[on].sqrt()[:, None]], -1), torch.nonzero(on)[:, 0]
+
+
+_TAPS = torch.tensor([[0, 0], [1, 0], [0, 1], [1, 1]])  # bilinear neighbours as (dx, dy)
+
+
 def warp_matrix(R: Tensor, size: int, radius: float = RADIUS) -> Tensor:
     """Rotations (..., 3, 3) -> bilinear warp weights (..., size², size²) from cells of i to j.
 
@@ -33,27 +47,18 @@ def warp_matrix(R: Tensor, size: int, radius: float = RADIUS) -> Tensor:
     are divided by the number of cells on the sphere, so a score is a mean similarity.
     """
     n = size * size
-    xy = cell_centres(size).to(R)
-    r2 = radius**2 - (xy**2).sum(-1)
-    on = r2 > 0
-    src = torch.cat([xy[on], -r2[on].sqrt()[:, None]], -1)  # (M, 3) front-surface points
+    src, rows = _sources(size, radius)
+    src, rows, taps = src.to(R), rows.to(R.device), _TAPS.to(R.device)
     X = torch.einsum("...ab,mb->...ma", R, src)  # (..., M, 3)
     facing = (-X[..., 2] / radius).clamp(min=0)
     g = (X[..., :2] + 1) * (size / 2) - 0.5  # continuous cell coordinates (col, row)
     g0 = g.floor()
-    frac = g - g0
-    g0 = g0.long()
-    rows = torch.nonzero(on)[:, 0].to(R.device)
-    W = R.new_zeros(R.shape[:-2] + (n, n))
-    for dx in (0, 1):
-        for dy in (0, 1):
-            cx, cy = g0[..., 0] + dx, g0[..., 1] + dy
-            wx = frac[..., 0] if dx else 1 - frac[..., 0]
-            wy = frac[..., 1] if dy else 1 - frac[..., 1]
-            w = wx * wy
-            inside = (cx >= 0) & (cx < size) & (cy >= 0) & (cy < size)
-            w = w * facing * inside / len(src)
-            col = (cy.clamp(0, size - 1) * size + cx.clamp(0, size - 1))
-            flat = rows * n + col  # (..., M) positions in the flattened (n, n) matrix
-            W = W.reshape(R.shape[:-2] + (n * n,)).scatter_add(-1, flat, w).reshape(W.shape)
-    return W
+    frac = (g - g0)[..., None, :]  # (..., M, 1, 2)
+    c = g0.long()[..., None, :] + taps  # (..., M, 4, 2) neighbour cells
+    w = torch.where(taps.bool(), frac, 1 - frac).prod(-1)  # (..., M, 4)
+    inside = ((c >= 0) & (c < size)).all(-1)
+    w = w * inside * (facing / len(src))[..., None]
+    col = c[..., 1].clamp(0, size - 1) * size + c[..., 0].clamp(0, size - 1)
+    flat = (rows[:, None] * n + col).flatten(-2)  # (..., 4M) positions in the flat (n, n) matrix
+    W = R.new_zeros(R.shape[:-2] + (n * n,)).scatter_add(-1, flat, w.flatten(-2))
+    return W.reshape(R.shape[:-2] + (n, n))
