@@ -62,7 +62,9 @@ def command(
         typer.Option(help="Resume from a checkpoint written by this command (last.pt)."),
     ] = None,
     init: Annotated[
-        Path | None, typer.Option(help="Start from these weights (our format) instead of ImageNet.")
+        Path | None,
+        typer.Option(help="Start from these weights (our format) instead of ImageNet; parameters "
+                     "the preset adds (e.g. the warp scale) keep their initial values."),
     ] = None,
     max_sequences: Annotated[
         int | None, typer.Option(help="Use at most this many training sequences.")
