@@ -7,8 +7,8 @@ Two kinds of model:
                      meaningful, timing of the network is not.
   --model full       the real architecture (EfficientNet-Lite0 + 256-wide head), randomly
                      initialised: timing is meaningful, accuracy is not.
-  --model PATH       a checkpoint (relpose_cli.model.weights.load_model) on synthetic renders
-                     when relpose_cli.data.render / procedural can make them, else random images.
+  --model PATH       a checkpoint (relpose_cli.model.weights.load_model) on `trials` rendered
+                     held-out test objects (turntable band, one object per trial).
 Faithful coordinate ascent runs `--faithful-iterations` steps and its time is extrapolated to
 the paper's 200 steps.
 
@@ -115,6 +115,18 @@ def run(model, images, R_gt, args, seed):
     return out
 
 
+def rendered_set(n: int, trial: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """n turntable-band views of held-out test object number `trial` (our renderer)."""
+    from relpose_cli.data import synthetic
+    from relpose_cli.data.images import to_tensor
+
+    objects = synthetic.list_objects()["test"]
+    rng = np.random.default_rng(7919 * trial + n)
+    spec = objects[int(rng.integers(len(objects)))]
+    imgs, R = synthetic.render_views(spec, n, rng, image_size=size, mode="band")[:2]
+    return to_tensor(list(imgs)), torch.as_tensor(R, dtype=torch.float64)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default="synthetic")
@@ -150,10 +162,12 @@ def main() -> None:
         for trial in range(args.trials):
             if args.model == "synthetic":
                 images, R_gt = synthetic_set(n, 1000 * n + trial)
-            else:
+            elif args.model == "full":
                 s = model.image_size
                 images = torch.randn(n, 3, s, s, generator=torch.Generator().manual_seed(trial))
                 R_gt = None
+            else:
+                images, R_gt = rendered_set(n, trial, model.image_size)
             with torch.no_grad():
                 for k, v in run(model, images, R_gt, args, trial).items():
                     rows.setdefault(k, []).append(v)
