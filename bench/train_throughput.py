@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from relpose_cli.config import ModelConfig
+from relpose_cli.config import preset
 from relpose_cli.geometry.rotations import random_rotations
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.relpose import RelPoseModel
@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = ModelConfig()
+    cfg = preset("lite0-synthetic")
     model = RelPoseModel(cfg)
     B, V = args.batch_sequences, args.views
     M = B * V
@@ -44,7 +44,7 @@ def main() -> None:
     trunk_ms = (time.perf_counter() - t) / M * 1000
     model.train()
     model.backbone.eval()
-    step = TrainStep(model)
+    steps = {False: TrainStep(model), True: TrainStep(model, shared_negatives=True)}
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4)
     grid = healpix_grid(3)
@@ -55,17 +55,19 @@ def main() -> None:
         f"{B} sequences x {V} views = {pairs} pairs/step, {args.threads} threads"
     )
     print(f"frozen trunk (cached once per image): {trunk_ms:.1f} ms/image")
-    print(f"{'candidates':>10} | {'s/step':>7} | {'pairs/s':>8}")
+    print(f"{'candidates':>10} | {'negatives':>10} | {'s/step':>7} | {'pairs/s':>8}")
     for k in [int(x) for x in args.candidates.split(",")]:
-        for i in range(args.steps + 1):
-            if i == 1:
-                t = time.perf_counter()
-            loss, _ = step(bank.trunk, bank.R, V, k, grid, gen)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        dt = (time.perf_counter() - t) / args.steps
-        print(f"{k:>10} | {dt:>7.3f} | {pairs / dt:>8.1f}")
+        for shared, step in steps.items():
+            for i in range(args.steps + 1):
+                if i == 1:
+                    t = time.perf_counter()
+                loss, _ = step(bank.trunk, bank.R, V, k, grid, gen)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            dt = (time.perf_counter() - t) / args.steps
+            kind = "shared" if shared else "per pair"
+            print(f"{k:>10} | {kind:>10} | {dt:>7.3f} | {pairs / dt:>8.1f}")
 
 
 if __name__ == "__main__":

@@ -10,8 +10,10 @@ import torch
 
 from relpose_cli.geometry.rotations import geodesic_distance, random_rotations
 from relpose_cli.geometry.so3_grid import healpix_grid
+from relpose_cli.model.relpose import tiny_model
 from relpose_cli.model.weights import load_model, read_checkpoint
-from relpose_cli.train.loss import candidate_rotations, nll_loss
+from relpose_cli.train.loss import candidate_rotations, nll_loss, shared_negatives
+from relpose_cli.train.trainer import TrainStep
 
 
 def test_candidates_put_ground_truth_first_and_keep_grid_geometry():
@@ -26,6 +28,34 @@ def test_candidates_put_ground_truth_first_and_keep_grid_geometry():
     assert torch.allclose(d0, d1, atol=1e-3)
     sub = candidate_rotations(R_gt, grid, k=16, generator=torch.Generator().manual_seed(1))
     assert sub.shape == (4, 16, 3, 3) and torch.allclose(sub[:, 0], R_gt, atol=1e-5)
+
+
+def test_shared_negatives_are_uniform_rotations():
+    grid = healpix_grid(2)
+    neg = shared_negatives(grid, 20000, torch.Generator().manual_seed(0))
+    assert neg.shape == (20000, 3, 3)
+    eye = torch.eye(3).expand(20000, 3, 3)
+    assert torch.allclose(neg @ neg.transpose(-1, -2), eye, atol=1e-5)
+    # Haar measure: every matrix entry has mean 0 and variance 1/3
+    assert neg.mean(0).abs().max() < 0.02
+    assert torch.allclose(neg.var(0), torch.full((3, 3), 1 / 3), atol=0.02)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_train_step_scores_ground_truth_first(shared):
+    """Both negative schemes give (pairs, K) energies whose column 0 is the ground truth."""
+    model = tiny_model()
+    step = TrainStep(model, shared_negatives=shared)
+    trunk = torch.randn(6, 3, 32, 32)
+    trunk_acts = model.backbone.trunk(trunk)
+    R = random_rotations(6, torch.Generator().manual_seed(2))
+    loss, energies = step(trunk_acts, R, 3, 16, healpix_grid(1), torch.Generator().manual_seed(3))
+    assert energies.shape == (2 * 3 * 2, 16)
+    assert torch.isfinite(loss)
+    feats = model.features_from_map(model.backbone.tail(trunk_acts))
+    R_10 = R[1] @ R[0].T  # pair (0 -> 1) of the first sequence comes first
+    e_gt = model.energies(feats[:1], feats[1:2], R_10[None])
+    assert torch.allclose(energies[0, 0], e_gt[0, 0], atol=1e-4)
 
 
 def test_nll_loss_is_minus_log_softmax_of_first_column():

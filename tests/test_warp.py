@@ -83,3 +83,21 @@ def test_warp_energy_has_gradients_for_gradient_ascent():
     R = _roll(20.0)[None].clone().requires_grad_(True)
     model.energies(feats[:1], feats[1:], R).sum().backward()
     assert R.grad is not None and torch.isfinite(R.grad).all() and R.grad.abs().sum() > 0
+
+
+def test_coarse_to_fine_table_entries_are_the_model_energies():
+    """Refined cells of the fast table hold exactly what the warp model gives for them."""
+    from relpose_cli.inference.pairwise import compute_table
+
+    cfg = ModelConfig(image_size=64, spatial_channels=8, hidden=32, warp=True)
+    torch.manual_seed(1)
+    model = RelPoseModel(cfg, pretrained_backbone=False).eval()
+    with torch.no_grad():
+        feats = model.encode(torch.randn(3, 3, 64, 64))
+        fast = compute_table(model, feats, level=2, coarse_level=1, top_cells=4)
+        best = fast.best()[0]
+        grid = healpix_grid(2)
+        for i, j in [(0, 1), (2, 0)]:
+            k = int(best[i, j])
+            direct = model.energies(feats[i : i + 1], feats[j : j + 1], grid[k : k + 1])
+            assert torch.isclose(fast.energies[i, j, k], direct[0, 0], atol=1e-5)

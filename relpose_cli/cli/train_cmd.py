@@ -40,8 +40,15 @@ def command(
     final_fraction: Annotated[
         float, typer.Option(help="Share of the steps trained with --candidates-final.")
     ] = 0.3,
+    shared_negatives: Annotated[
+        bool,
+        typer.Option(
+            help="Draw the softmax's non-ground-truth rotations once per step for all pairs "
+            "(2.5x faster at 1024 with the warp term) instead of per pair."
+        ),
+    ] = True,
     lr: Annotated[
-        float, typer.Option(help="AdamW learning rate of the head (backbone tail: x0.3).")
+        float, typer.Option(help="AdamW learning rate of the head (backbone tail: x0.1).")
     ] = 3e-4,
     weight_decay: Annotated[float, typer.Option(help="AdamW weight decay.")] = 1e-4,
     trainable_from: Annotated[
@@ -136,6 +143,7 @@ def command(
         candidates=candidates,
         candidates_final=candidates_final,
         final_fraction=final_fraction,
+        shared_negatives=shared_negatives,
         lr=lr,
         weight_decay=weight_decay,
         val_every=val_every,

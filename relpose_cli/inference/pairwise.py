@@ -183,12 +183,13 @@ def compute_table(
         nonlocal done, evals
         q = R.shape[-3]
         step = max(1, MAX_BATCH // q)
+        shared = None if pe is None or R.ndim != 3 else model.query_embedding(R)
         out = []
         for s in range(0, len(p), step):
             sel = p[s : s + step]
             Rs = R if R.ndim == 3 else R[s : s + step]
             if pe is not None:
-                qe = model.query_embedding(Rs)
+                qe = shared if shared is not None else model.query_embedding(Rs)
                 out.append(model.score(pe[sel], qe))
             else:
                 out.append(model.energies(features[ii[sel]], features[jj[sel]], Rs))
@@ -207,11 +208,13 @@ def compute_table(
             idx = children[top].reshape(len(pairs), -1)  # (P, T·C) fine indices
             E = E[:, parent]
             if pe is not None:
-                qe_fine = model.query_embedding(fine)
+                # rotation halves only for the fine cells some pair needs
+                needed, slot = idx.unique(return_inverse=True)
+                qe_fine = model.query_embedding(fine[needed])
                 step = max(1, MAX_BATCH // idx.shape[1])
                 for s in range(0, len(pairs), step):
                     sel = allp[s : s + step]
-                    E[sel[:, None], idx[sel]] = model.score(pe[sel], qe_fine[idx[sel]])
+                    E[sel[:, None], idx[sel]] = model.score(pe[sel], qe_fine[slot[sel]])
                     done += len(sel) * idx.shape[1]
                     evals += len(sel) * idx.shape[1]
                     if progress is not None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from relpose_cli.geometry.rotations import random_rotations
+
 
 def candidate_rotations(
     R_gt: Tensor, grid: Tensor, k: int, generator: torch.Generator | None = None
@@ -24,6 +26,18 @@ def candidate_rotations(
         idx = torch.cat([torch.zeros(P, 1, dtype=torch.long), rest], -1)
     align = R_gt @ grid[0].T.to(R_gt)  # (P, 3, 3)
     return align[:, None] @ grid.to(R_gt)[idx]
+
+
+def shared_negatives(grid: Tensor, k: int, generator: torch.Generator | None = None) -> Tensor:
+    """k rotations (k, 3, 3) drawn uniformly, shared by every pair of a batch.
+
+    A random rigid rotation of random grid entries is uniform on SO(3), like the per-example
+    sets of `candidate_rotations`; sharing them lets the warp term and the rotation half of the
+    head run once per batch instead of once per pair. Each pair's ground truth goes in front.
+    """
+    idx = torch.randint(0, grid.shape[0], (k,), generator=generator)
+    spin = random_rotations(1, generator, grid.dtype)[0]
+    return spin.to(grid) @ grid[idx]
 
 
 def nll_loss(energies: Tensor) -> Tensor:

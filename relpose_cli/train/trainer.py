@@ -27,7 +27,7 @@ from relpose_cli.model.regression import RegressionModel, regression_loss, save_
 from relpose_cli.model.relpose import RelPoseModel
 from relpose_cli.model.weights import read_checkpoint, save_checkpoint
 from relpose_cli.train.data import SequenceBank, to_network_input
-from relpose_cli.train.loss import candidate_rotations, nll_loss
+from relpose_cli.train.loss import candidate_rotations, nll_loss, shared_negatives
 
 
 @dataclass
@@ -38,6 +38,7 @@ class TrainConfig:
     candidates: int = 256
     candidates_final: int = 2048
     final_fraction: float = 0.3  # last share of the steps uses `candidates_final`
+    shared_negatives: bool = True  # one uniform negative set per step (loss.shared_negatives)
     lr: float = 3e-4
     backbone_lr_scale: float = 0.1
     weight_decay: float = 1e-4
@@ -56,9 +57,12 @@ class TrainStep(nn.Module):
     (`--model regression`) the geodesic error of its predicted R_j_from_i.
     """
 
-    def __init__(self, model: RelPoseModel | RegressionModel) -> None:
+    def __init__(
+        self, model: RelPoseModel | RegressionModel, shared_negatives: bool = False
+    ) -> None:
         super().__init__()
         self.model = model
+        self.shared_negatives = shared_negatives
 
     def forward(
         self,
@@ -81,8 +85,19 @@ class TrainStep(nn.Module):
         if isinstance(m, RegressionModel):
             pred = m.predict(feats[gi], feats[gj])
             return regression_loss(pred, R_rel), pred.detach()
-        cands = candidate_rotations(R_rel, grid, candidates, generator)
-        energies = m.energies(feats[gi], feats[gj], cands)
+        if self.shared_negatives and candidates < grid.shape[0]:
+            pair = m.pair_embedding(feats[gi], feats[gj])
+            negatives = shared_negatives(grid, candidates - 1, generator)
+            energies = torch.cat(
+                [
+                    m.score(pair, m.query_embedding(R_rel[:, None])),
+                    m.score(pair, m.query_embedding(negatives)),
+                ],
+                -1,
+            )
+        else:
+            cands = candidate_rotations(R_rel, grid, candidates, generator)
+            energies = m.energies(feats[gi], feats[gj], cands)
         return nll_loss(energies), energies.detach()
 
 
@@ -217,7 +232,7 @@ def train(
         elapsed0 = float(extra.get("elapsed", 0.0))
         logger.info("resumed from %s at step %d", resume, step)
 
-    runner: nn.Module = TrainStep(model)
+    runner: nn.Module = TrainStep(model, cfg.shared_negatives)
     if world > 1:
         runner = nn.parallel.DistributedDataParallel(runner)
     log_path = out / "log.csv"
