@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from relpose_cli.eval.metrics import accuracy
 from relpose_cli.geometry.rotations import geodesic_distance
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.inference.distribution import count_separated_modes, pair_distribution
@@ -57,8 +58,8 @@ def by_baseline(errors: list[float], baselines: list[float]) -> dict:
         sel = (b >= lo) & (b < hi)
         if sel.any():
             rows[f"baseline {lo}-{min(hi, 180)}° ({int(sel.sum())} pairs)"] = {
-                "acc15": float((e[sel] < 15).float().mean()),
-                "acc30": float((e[sel] < 30).float().mean()),
+                "acc15": accuracy(e[sel].numpy(), 15.0),
+                "acc30": accuracy(e[sel].numpy(), 30.0),
                 "median_err": float(e[sel].median()),
             }
     return rows

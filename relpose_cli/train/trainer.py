@@ -20,7 +20,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from relpose_cli.geometry.rotations import geodesic_distance
+from relpose_cli.geometry.rotations import geodesic_distance, rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.log import logger
 from relpose_cli.model.regression import RegressionModel, regression_loss, save_regression
@@ -146,10 +146,11 @@ def evaluate_pairs(
         feats = model.encode(to_network_input(bank.images[ids], model.image_size))
     regression = isinstance(model, RegressionModel)
     q = None if regression else model.query_embedding(grid)
-    errs, nll = [], []
+    errs, nll, baselines = [], [], []
     for a, b in pairs:
         fa, fb = feats[where[a]][None], feats[where[b]][None]
         R_rel = bank.R[b] @ bank.R[a].T
+        baselines.append(float(rotation_angle(R_rel)) * 180 / math.pi)
         if regression:
             best = model.predict(fa, fb)[0]
         else:
@@ -166,12 +167,8 @@ def evaluate_pairs(
         "nll": sum(nll) / len(nll) if nll else float("nan"),
     }
     if per_pair:
-        eye = torch.eye(3)
         out["errors"] = errs
-        out["baselines"] = [
-            float(geodesic_distance(bank.R[b] @ bank.R[a].T, eye)) * 180 / math.pi
-            for a, b in pairs
-        ]
+        out["baselines"] = baselines
     return out
 
 
