@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+import logging
+import os
 import sys
 from typing import Annotated
 
@@ -68,6 +70,38 @@ def __getattr__(name: str) -> typer.Typer:
     raise AttributeError(name)
 
 
+def _exit_code(exc: SystemExit) -> int:
+    """The process exit status of a SystemExit, as the interpreter would compute it."""
+    if exc.code is None:
+        return 0
+    if isinstance(exc.code, int):
+        return exc.code
+    print(exc.code, file=sys.stderr)
+    return 1
+
+
 def main() -> None:
-    """Console-script entry point."""
-    _register(_invoked(sys.argv[1:]))()
+    """Console-script entry point.
+
+    Commands other than `train` leave through os._exit once their output is flushed: the
+    interpreter's teardown of torch's modules costs ~0.4 s a run on this machine (a seventh of a
+    5-image solve) and does nothing a finished command needs. Every output is already closed and
+    renamed into place by then. `train` exits normally (torchrun and its worker processes), and so
+    does a run under a profiler or a coverage tracer.
+    """
+    names = _invoked(sys.argv[1:])
+    try:
+        _register(names)()
+    except SystemExit as exc:
+        code = _exit_code(exc)
+    else:
+        code = 0
+    if names == ("train",) or sys.getprofile() is not None or sys.gettrace() is not None:
+        sys.exit(code)  # profilers and coverage write their data at normal exit
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`| head`) or stream: nothing left to say
+            pass
+    os._exit(code)
