@@ -173,8 +173,7 @@ def estimate_rotations(
     built (so the geometry can run in a thread beside the network); geometry: "off" ignores
     them, "auto" adds them to the learned energies (weight λ = geometry_weight), "only" uses them
     alone (`model` may then be None and only images.shape[0] is read); with factors, "auto" and
-    "only" end with
-    `geo.refine_rotations`.
+    "only" end with `geo.refine_rotations`.
     """
     if method not in METHODS:
         raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
