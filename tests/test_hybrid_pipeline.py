@@ -122,28 +122,6 @@ def test_hybrid_with_factors_follows_the_geometry(model, cube, cube_factors):
     assert auto.settings["evaluations"] >= off.settings["evaluations"]  # the model table is read
 
 
-def test_factors_may_come_later_from_a_callable(model, cube_factors):
-    """solve runs the geometry in a thread and hands over a callable: same answer as the dict."""
-    images = _images(3, seed=2)
-    calls = []
-
-    def later():
-        calls.append(1)
-        return cube_factors
-
-    with torch.no_grad():
-        now = pl.estimate_rotations(model, images, iterations=2, geometry="auto",
-                                    factors=cube_factors, **TABLE)
-        deferred = pl.estimate_rotations(model, images, iterations=2, geometry="auto",
-                                         factors=later, **TABLE)
-        only = pl.estimate_rotations(None, torch.zeros(3, 3, 8, 8), geometry="only",
-                                     factors=later, level=2)
-    assert calls == [1, 1]
-    assert torch.equal(now.rotations, deferred.rotations)
-    assert deferred.settings["geometry_factors"] == len(cube_factors)
-    assert only.settings["geometry_factors"] == len(cube_factors)
-
-
 def test_bad_geometry_mode_is_a_clear_error(model):
     from relpose_cli.errors import RelposeError
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Annotated
 
@@ -221,20 +220,18 @@ def command(
     if coarse_level is not None:
         table_opts["coarse_level"] = None if coarse_level == grid_level else coarse_level
 
-    with progress(quiet) as bar, ThreadPoolExecutor(max_workers=1) as pool:
+    with progress(quiet) as bar:
         if old is None:
-            factors = {}
+            factors, focal_sources = {}, {}
             if geometry != "off":
-                # SIFT and matching (OpenCV, GIL released) run beside the network's table
-                job = pool.submit(_geometry_factors, photo_set, crops, focal, bar)
-                factors = lambda: job.result()[0]  # noqa: E731
+                factors, focal_sources = _geometry_factors(photo_set, crops, focal, bar)
             res = estimate_rotations(
                 model, images, method=method, seed=seed, iterations=iterations, samples=samples,
                 faithful=faithful, progress=bar, factors=factors, geometry=geometry,
                 geometry_weight=geometry_weight, **table_opts,
             )
             if geometry != "off":
-                res.settings["geometry_focal"] = job.result()[1]
+                res.settings["geometry_focal"] = focal_sources
         else:
             index = {n: k for k, n in enumerate(photo_set.names)}
             missing = [n for n in old.names if n not in index]

@@ -15,7 +15,6 @@ after the solve, both refine the rotations below the grid resolution over the ge
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,8 +42,6 @@ from relpose_cli.inference.solvers import (
 )
 from relpose_cli.inference.solvers.base import ProgressFn, camera_confidence, joint_score
 from relpose_cli.log import logger
-
-Factors = dict[tuple[int, int], geo.Factor]
 
 FAST_TABLE = {"level": 3, "coarse_level": 1, "top_cells": 32}
 FAITHFUL_TABLE = {"level": 3, "coarse_level": None, "top_cells": 0}
@@ -159,7 +156,7 @@ def estimate_rotations(
     level: int | None = None,
     coarse_level: int | None = -1,
     top_cells: int | None = None,
-    factors: Factors | Callable[[], Factors] | None = None,
+    factors: dict[tuple[int, int], geo.Factor] | None = None,
     geometry: str = "off",
     geometry_weight: float = geo.DEFAULT_WEIGHT,
 ) -> SolveResult:
@@ -169,27 +166,21 @@ def estimate_rotations(
     gradient-ascent Adam steps (default 200). samples: uniform candidates per step (faithful
     default 250,000; fast default 0). progress: a Rich Progress (tasks features, pairs,
     iterations) or None. factors: two-view factors {(i, j): Factor on R_j_from_i} (from
-    `estimate_geometry_factors`), or a callable giving them, called once the learned table is
-    built (so the geometry can run in a thread beside the network); geometry: "off" ignores
-    them, "auto" adds them to the learned energies (weight λ = geometry_weight), "only" uses them
-    alone (`model` may then be None and only images.shape[0] is read); with factors, "auto" and
-    "only" end with `geo.refine_rotations`.
+    `estimate_geometry_factors`); geometry: "off" ignores them, "auto" adds them to the learned
+    energies (weight λ = geometry_weight), "only" uses them alone (`model` may then be None and
+    only images.shape[0] is read); with factors, "auto" and "only" end with
+    `geo.refine_rotations`.
     """
     if method not in METHODS:
         raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     geo.check_mode(geometry)
-    pending = factors if callable(factors) else None
-    factors = {} if pending is not None else dict(factors or {})
+    factors = dict(factors or {})
     if geometry == "only":
-        if pending is not None:
-            factors = dict(pending())
         if images.shape[0] < 2:
             raise RelposeError(f"need at least 2 images, got {images.shape[0]}")
         scorer = _geometry_only_scorer(images.shape[0], faithful, level, factors, geometry_weight)
     else:
         scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress)
-        if pending is not None:
-            factors = dict(pending())
         if geometry == "auto" and factors:
             scorer = geo.HybridScorer(scorer, factors, geometry_weight)
     gen = torch.Generator().manual_seed(seed)
