@@ -48,15 +48,17 @@ def main() -> None:
     ap.add_argument("--weights", default=None)
     args = ap.parse_args()
     extra = ["--weights", args.weights] if args.weights else []
-    print("| folder | images | geometry | wall s (median) | peak MB | accuracy |")
-    print("|---|---|---|---|---|---|")
+    print("| folder | images | geometry | wall s (median) | range s | peak MB | accuracy |")
+    print("|---|---|---|---|---|---|---|")
     for folder in args.folders:
         n = len(list((folder / "images").glob("*"))) if (folder / "images").is_dir() else "?"
         for geometry in ("off", "auto"):
             runs = [run_once(folder, geometry, extra) for _ in range(args.runs)]
             wall = statistics.median(r[0] for r in runs)
             peak = max(r[1] for r in runs)
-            print(f"| {folder.name} | {n} | {geometry} | {wall:.2f} | {peak:.0f} | {runs[-1][2]} |")
+            lo, hi = min(r[0] for r in runs), max(r[0] for r in runs)
+            print(f"| {folder.name} | {n} | {geometry} | {wall:.2f} | {lo:.2f}–{hi:.2f} "
+                  f"| {peak:.0f} | {runs[-1][2]} |")
 
 
 if __name__ == "__main__":

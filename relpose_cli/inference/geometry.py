@@ -20,7 +20,9 @@ box but kept in full-image pixels, so the full image's intrinsics K (3, 3) apply
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -375,7 +377,9 @@ def estimate_factors(
     if len(boxes) != n or len(Ks) != n:
         raise RelposeError(f"need one box and one K per image: {n} images, {len(boxes)} boxes, "
                            f"{len(Ks)} intrinsics")  # fmt: skip
-    feats = [detect_features(im, box, max_features) for im, box in zip(images, boxes, strict=True)]
+    # OpenCV's SIFT runs on one core and releases the GIL: one thread per core halves this step
+    with ThreadPoolExecutor(max_workers=max(1, min(n, os.cpu_count() or 1))) as pool:
+        feats = list(pool.map(detect_features, images, boxes, [max_features] * n))
     Ks = [np.asarray(K, np.float64) for K in Ks]
     factors: dict[tuple[int, int], Factor] = {}
     total, done = n * (n - 1) // 2, 0
