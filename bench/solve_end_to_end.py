@@ -2,6 +2,9 @@
 images -> cams.json) on photo folders, with two-view geometry on and off.
 
     python bench/solve_end_to_end.py FOLDER [FOLDER ...] [--runs 3] [--weights PATH]
+
+The folders of RESULTS.md are made by bench/make_turntable.py (20 views of validation mesh 0,
+and every 4th of them for N = 5).
 """
 
 from __future__ import annotations
