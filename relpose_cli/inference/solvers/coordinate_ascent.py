@@ -38,7 +38,7 @@ FAITHFUL_ITERATIONS = 200
 FAITHFUL_SAMPLES = 250_000
 FAST_SWEEPS = 10
 # Sweeps stop when they gain less than this per camera (log-probability units). Past the first
-# sweeps the gains are sub-degree local moves: on 100 held-out rendered objects (N = 5 and 8) a
+# sweeps the gains are sub-degree local moves: on 100 held-out test renders (N = 5 and 8) a
 # tolerance of 0.05 instead of 0.001 cut the solver's time by 45% at equal accuracy.
 SWEEP_TOL = 0.05
 LOCAL_SCALES_DEG = (6.0, 2.0, 0.7)
