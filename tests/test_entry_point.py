@@ -30,9 +30,9 @@ def test_unknown_command_exits_two() -> None:
 
 
 def test_error_is_one_line_with_nonzero_exit(tmp_path: Path) -> None:
-    res = _run("solve", str(tmp_path / "missing"), "--out", str(tmp_path / "c.json"))
-    assert res.returncode == 2
     missing = tmp_path / "missing"
+    res = _run("solve", str(missing), "--out", str(tmp_path / "c.json"))
+    assert res.returncode == 2
     assert res.stderr.strip().splitlines() == [f"error: photo folder not found: {missing}"]
     assert "Traceback" not in res.stderr
     assert not (tmp_path / "c.json").exists()

@@ -175,12 +175,11 @@ def compute_table(
         levels = [healpix_grid(lv) for lv in range(coarse_level, level + 1)]
     pe = _pair_embeddings(model, features, pairs)
     total = len(pairs) * (len(levels[0]) + (len(levels) - 1) * top_cells * 10)
-    done = 0
-    evals = 0
+    done = 0  # MLP (pair, rotation) evaluations so far: progress and PairwiseTable.evaluations
 
     def run(p: Tensor, G: Tensor, R: Tensor) -> Tensor:
         """Energies (len(p), Q) of pairs p for rotations R (Q | len(p)×Q, 3, 3) of grid G."""
-        nonlocal done, evals
+        nonlocal done
         q = R.shape[-3]
         step = max(1, MAX_BATCH // q)
         shared = None if pe is None or R.ndim != 3 else model.query_embedding(R)
@@ -194,7 +193,6 @@ def compute_table(
             else:
                 out.append(model.energies(features[ii[sel]], features[jj[sel]], Rs))
             done += len(sel) * q
-            evals += len(sel) * q
             if progress is not None:
                 progress(min(done, total), total)
         return torch.cat(out, 0)
@@ -216,7 +214,6 @@ def compute_table(
                     sel = allp[s : s + step]
                     E[sel[:, None], idx[sel]] = model.score(pe[sel], qe_fine[slot[sel]])
                     done += len(sel) * idx.shape[1]
-                    evals += len(sel) * idx.shape[1]
                     if progress is not None:
                         progress(min(done, total), total)
             else:
@@ -225,7 +222,7 @@ def compute_table(
         progress(total, total)
     energies = torch.zeros(n, n, E.shape[1], dtype=torch.float32)
     energies[ii, jj] = E.float()
-    return PairwiseTable(levels[-1].float(), energies, evals)
+    return PairwiseTable(levels[-1].float(), energies, done)
 
 
 class ModelScorer:
