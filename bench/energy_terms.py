@@ -20,24 +20,13 @@ import math
 import torch
 import torch.nn.functional as F
 
-from relpose_cli.geometry.rotations import geodesic_distance
+from relpose_cli.geometry.rotations import geodesic_distance, rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.warp import warp_matrix
 from relpose_cli.model.weights import load_model
 from relpose_cli.train.data import load_render_cache, to_network_input
 
 BANDS = ((0, 45), (45, 90), (90, 181))
-
-
-def random_pairs(bank, n: int, seed: int) -> list[tuple[int, int]]:
-    """n (view, view) pairs: a random sequence, then two distinct random views of it."""
-    g = torch.Generator().manual_seed(seed)
-    out = []
-    for _ in range(n):
-        views = bank.views_of(int(torch.randint(bank.num_sequences, (1,), generator=g)))
-        a, b = views[torch.randperm(len(views), generator=g)[:2]]
-        out.append((int(a), int(b)))
-    return out
 
 
 def main() -> None:
@@ -53,7 +42,7 @@ def main() -> None:
     if not model.config.warp:
         raise SystemExit("this bench needs a model with the warp term")
     bank = load_render_cache(args.data)
-    pairs = random_pairs(bank, args.pairs, args.seed)
+    pairs = bank.random_pairs(args.pairs, args.seed)
     ids = sorted({v for p in pairs for v in p})
     row = {v: k for k, v in enumerate(ids)}
     grid = healpix_grid(2)
@@ -69,7 +58,7 @@ def main() -> None:
         for a, b in pairs:
             i, j = row[a], row[b]
             R = bank.R[b] @ bank.R[a].T
-            baselines.append(math.degrees(float(geodesic_distance(R, torch.eye(3)))))
+            baselines.append(math.degrees(float(rotation_angle(R))))
             pe = model.pair_embedding(feats[i][None], feats[j][None])
             mlp = model.head(pe[:, :h], query[:, :h])[0]
             warp = model.warp_scale * (pe[:, h:] @ query[:, h:].T)[0]

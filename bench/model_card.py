@@ -39,17 +39,6 @@ def band_sequences(bank: SequenceBank) -> list[int]:
     return out
 
 
-def random_pairs(bank: SequenceBank, n: int, seed: int) -> list[tuple[int, int]]:
-    g = torch.Generator().manual_seed(seed)
-    pairs = []
-    for _ in range(n):
-        s = int(torch.randint(bank.num_sequences, (1,), generator=g))
-        v = bank.views_of(s)
-        a, b = v[torch.randperm(len(v), generator=g)[:2]]
-        pairs.append((int(a), int(b)))
-    return pairs
-
-
 def by_baseline(errors: list[float], baselines: list[float]) -> dict:
     """Accuracy of the same pairs grouped by their true relative rotation angle."""
     e, b = torch.tensor(errors), torch.tensor(baselines)
@@ -67,7 +56,7 @@ def by_baseline(errors: list[float], baselines: list[float]) -> dict:
 
 def prior_rotation(train: SequenceBank, grid: torch.Tensor, n: int = 20000) -> torch.Tensor:
     """The grid rotation within 15° of the most training relative rotations."""
-    rel = torch.stack([train.R[b] @ train.R[a].T for a, b in random_pairs(train, n, 0)])
+    rel = torch.stack([train.R[b] @ train.R[a].T for a, b in train.random_pairs(n, 0)])
     cos = (grid.reshape(-1, 9) @ rel.reshape(-1, 9).T - 1) / 2  # cos of angle, (G, n)
     counts = (cos > math.cos(math.radians(15))).sum(1)
     return grid[counts.argmax()]
@@ -77,7 +66,7 @@ def prior_accuracy(bank: SequenceBank, R_prior: torch.Tensor, n: int) -> dict:
     errs = torch.tensor(
         [
             math.degrees(float(geodesic_distance(R_prior, bank.R[b] @ bank.R[a].T)))
-            for a, b in random_pairs(bank, n, 1)
+            for a, b in bank.random_pairs(n, 1)
         ]
     )
     return {
@@ -94,7 +83,7 @@ def multimodal_share(model, bank: SequenceBank, grid, n: int, symmetric: bool) -
     if not seqs:
         return float("nan"), 0
     sub = bank.subset(seqs)
-    pairs = random_pairs(sub, n, 2)
+    pairs = sub.random_pairs(n, 2)
     feats = model.features_from_map(model.backbone.tail(sub.trunk.float()))
     multi = sum(
         count_separated_modes(pair_distribution(model, feats[a], feats[b], grid)) >= 2

@@ -19,7 +19,6 @@ are a small-sample check of the domain gap, not an accuracy estimate.
 from __future__ import annotations
 
 import argparse
-import math
 import tempfile
 from pathlib import Path
 
@@ -29,8 +28,13 @@ import torch
 from relpose_cli.data.folder import load_crops, load_photo_set
 from relpose_cli.data.images import to_tensor
 from relpose_cli.eval.colmap_baseline import run_colmap
-from relpose_cli.eval.metrics import accuracy
-from relpose_cli.geometry.rotations import geodesic_distance
+from relpose_cli.eval.metrics import (
+    accuracy,
+    pair_indices,
+    relative_rotation_errors,
+    rotation_errors,
+)
+from relpose_cli.geometry.rotations import rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.inference.pairwise import encode_images
 from relpose_cli.inference.pipeline import estimate_rotations
@@ -47,22 +51,18 @@ def reference_rotations(photo_set) -> dict[int, np.ndarray]:
 
 def pair_errors(model, images: torch.Tensor, ref: dict[int, np.ndarray], grid: torch.Tensor):
     """Baselines, pairwise top-1 errors and joint-solve errors (degrees) of registered pairs."""
-    feats = encode_images(model, images)
-    solved = estimate_rotations(model, images).rotations.double()
     keys = sorted(ref)
-    base, pair, joint = [], [], []
+    R_ref = torch.from_numpy(np.stack([ref[k] for k in keys]))
+    i, j = pair_indices(len(keys))
+    rel = R_ref[j] @ R_ref[i].transpose(-1, -2)  # reference R_j_from_i, in pair_indices order
+    feats = encode_images(model, images)
     with torch.no_grad():
-        for i in keys:
-            for j in keys:
-                if i == j:
-                    continue
-                R = torch.from_numpy(ref[j] @ ref[i].T)
-                e = model.energies(feats[i][None], feats[j][None], grid)[0]
-                base.append(math.degrees(float(geodesic_distance(R, torch.eye(3, dtype=R.dtype)))))
-                pair.append(math.degrees(float(geodesic_distance(grid[e.argmax()].double(), R))))
-                rel = solved[j] @ solved[i].T
-                joint.append(math.degrees(float(geodesic_distance(rel, R))))
-    return np.array(base), np.array(pair), np.array(joint)
+        top1 = torch.stack([
+            grid[model.energies(feats[keys[a]][None], feats[keys[b]][None], grid)[0].argmax()]
+            for a, b in zip(i, j, strict=True)
+        ])
+    joint = relative_rotation_errors(estimate_rotations(model, images).rotations[keys], R_ref)
+    return np.degrees(rotation_angle(rel).numpy()), rotation_errors(top1, rel), joint
 
 
 def _acc(e: np.ndarray) -> str:

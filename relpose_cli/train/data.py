@@ -36,6 +36,16 @@ class SequenceBank:
     def views_of(self, s: int) -> Tensor:
         return torch.nonzero(self.seq == s)[:, 0]
 
+    def random_pairs(self, n: int, seed: int) -> list[tuple[int, int]]:
+        """n (view, view) index pairs: a random sequence, then two distinct random views of it."""
+        g = torch.Generator().manual_seed(seed)
+        pairs = []
+        for _ in range(n):
+            views = self.views_of(int(torch.randint(self.num_sequences, (1,), generator=g)))
+            a, b = views[torch.randperm(len(views), generator=g)[:2]]
+            pairs.append((int(a), int(b)))
+        return pairs
+
     def subset(self, sequences: Iterable[int]) -> SequenceBank:
         keep = sorted(set(int(s) for s in sequences))
         remap = {s: i for i, s in enumerate(keep)}

@@ -130,14 +130,7 @@ def evaluate_pairs(
     per_pair adds each pair's error and ground-truth rotation angle (the baseline), in degrees.
     """
     model.eval()
-    g = torch.Generator().manual_seed(seed)
-    S = bank.num_sequences
-    pairs = []
-    for _ in range(n_pairs):
-        s = int(torch.randint(S, (1,), generator=g))
-        views = bank.views_of(s)
-        a, b = views[torch.randperm(len(views), generator=g)[:2]]
-        pairs.append((int(a), int(b)))
+    pairs = bank.random_pairs(n_pairs, seed)
     ids = torch.tensor(sorted({v for p in pairs for v in p}))
     where = {int(v): k for k, v in enumerate(ids)}
     if bank.trunk is not None:
