@@ -1,10 +1,11 @@
 """Bench: what each term of the energy contributes, and whether a finer warp map would add to it.
 
-The bundled model's energy is MLP + s · warp (5 × 5 map after the last block). On random view
-pairs of a render cache it prints pairwise top-1 Acc@15 / Acc@30 (argmax over the 4,608-rotation
-level-2 grid) by baseline band for
+The bundled model's energy is MLP + s · warp (5 × 5 map after the last block), plus the frame
+term for models that have one. On random view pairs of a render cache it prints pairwise top-1
+Acc@15 / Acc@30 (argmax over the 4,608-rotation level-2 grid) by baseline band for
 
-- each term alone, and the MLP plus the warp term at c × its trained scale s;
+- each term alone, and the MLP plus the warp term at c × its trained scale s (plus the frame
+  term, where there is one);
 - the full energy plus α × a 10 × 10 warp term on the *frozen* trunk map (block 10, 112
   channels, unit columns), no training: if finer, generic features matched better, this would
   already show it for small baselines.
@@ -46,7 +47,6 @@ def main() -> None:
     ids = sorted({v for p in pairs for v in p})
     row = {v: k for k, v in enumerate(ids)}
     grid = healpix_grid(2)
-    h = model.config.hidden
     errors: dict[str, list[float]] = {}
     baselines = []
     with torch.no_grad():
@@ -59,15 +59,24 @@ def main() -> None:
             i, j = row[a], row[b]
             R = bank.R[b] @ bank.R[a].T
             baselines.append(math.degrees(float(rotation_angle(R))))
-            pe = model.pair_embedding(feats[i][None], feats[j][None])
-            mlp = model.head(pe[:, :h], query[:, :h])[0]
-            warp = model.warp_scale * (pe[:, h:] @ query[:, h:].T)[0]
+            terms = model.energy_terms(
+                model.pair_embedding(feats[i][None], feats[j][None]), query
+            )
+            mlp, warp = terms["mlp"][0], terms["warp"][0]
+            frame = terms["frame"][0] if "frame" in terms else torch.zeros_like(mlp)
+            plus = " + frame" if "frame" in terms else ""
             fine_warp = w10 @ (fine[i].T @ fine[j]).flatten()
             energies = {"MLP alone": mlp, "warp alone": warp}
+            if "frame" in terms:
+                energies["frame alone"] = frame
+                energies["MLP + warp (no frame)"] = mlp + warp
             for c in (0.5, 0.75, 1.0, 1.25):
-                energies[f"MLP + {c} x warp" + (" (trained)" if c == 1.0 else "")] = mlp + c * warp
+                name = f"MLP + {c} x warp{plus}" + (" (the model)" if c == 1.0 else "")
+                energies[name] = mlp + c * warp + frame
             for alpha in (5, 10, 20):
-                energies[f"full + {alpha} x 10x10 frozen warp"] = mlp + warp + alpha * fine_warp
+                energies[f"model + {alpha} x 10x10 frozen warp"] = (
+                    mlp + warp + frame + alpha * fine_warp
+                )
             for name, e in energies.items():
                 err = math.degrees(float(geodesic_distance(grid[e.argmax()], R)))
                 errors.setdefault(name, []).append(err)

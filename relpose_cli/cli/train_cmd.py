@@ -24,7 +24,12 @@ def command(
         Path | None, typer.Option("--val-data", help="Render cache of validation objects.")
     ] = None,
     preset_name: Annotated[
-        str, typer.Option("--preset", help="Architecture preset: lite0-synthetic or paper.")
+        str,
+        typer.Option(
+            "--preset",
+            help="Architecture preset: lite0-synthetic, lite0-synthetic-frame (adds the frame "
+            "energy) or paper.",
+        ),
     ] = "lite0-synthetic",
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 20000,
     batch_sequences: Annotated[int, typer.Option(help="Sequences per step.")] = 8,

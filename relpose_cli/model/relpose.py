@@ -52,6 +52,14 @@ class RelPoseModel(nn.Module):
             if config.pair_encoder != "corr":
                 raise ValueError("the warp energy needs pair_encoder='corr'")
             self.warp_scale = nn.Parameter(torch.tensor(10.0))
+        if config.frame:
+            if config.pair_encoder != "corr":
+                raise ValueError("the frame energy needs pair_encoder='corr'")
+            self.frame_head = nn.Sequential(
+                nn.Linear(c + config.spatial_channels * self.map_size**2, config.hidden),
+                nn.LeakyReLU(),
+                nn.Linear(config.hidden, 9),
+            )
 
     # -- images -> features ------------------------------------------------------------------
     def features_from_map(self, fmap: Tensor) -> Tensor:
@@ -71,7 +79,8 @@ class RelPoseModel(nn.Module):
         """(P, D) features of images i and j -> (P, E) pair half of the energy.
 
         E = hidden (the first-layer pair half), followed with the warp energy by the
-        hw·hw correlation of the two maps.
+        hw·hw correlation of the two maps, and with the frame energy by the flattened 3 × 3
+        matrix A_j A_iᵀ of the two images' predicted axes (`frame_axes`).
         """
         if self.config.pair_encoder == "concat":
             return self.head.embed_feature(torch.cat([feat_i, feat_j], -1))
@@ -80,33 +89,61 @@ class RelPoseModel(nn.Module):
         gi, si = feat_i[:, :c], feat_i[:, c:].reshape(len(feat_i), -1, hw)
         gj, sj = feat_j[:, :c], feat_j[:, c:].reshape(len(feat_j), -1, hw)
         corr = torch.einsum("pcm,pcn->pmn", si, sj).flatten(1)  # (P, hw·hw) cosine similarities
-        pe = self.head.embed_feature(torch.cat([gi, gj, corr], -1))
-        return torch.cat([pe, corr], -1) if self.config.warp else pe
+        parts = [self.head.embed_feature(torch.cat([gi, gj, corr], -1))]
+        if self.config.warp:
+            parts.append(corr)
+        if self.config.frame:
+            Ai, Aj = self.frame_axes(feat_i), self.frame_axes(feat_j)
+            parts.append((Aj @ Ai.transpose(-1, -2)).flatten(1))
+        return torch.cat(parts, -1)
+
+    def frame_axes(self, feat: Tensor) -> Tensor:
+        """Per-image features (P, D) -> (P, 3, 3): three axes of the object, in camera
+        coordinates, as columns whose lengths are the confidence in each. The spatial map is
+        part of the input because the pooled feature alone barely encodes orientation.
+
+        The frame energy of R_j_from_i is tr(Rᵀ A_j A_iᵀ) = Σ_k (R a_ik) · a_jk: large when R
+        carries image i's axes onto image j's, a matrix-Fisher term on SO(3). The axes are never
+        supervised; only their relative rotation is, so they may settle in any frame that is
+        consistent across views of an object (for a symmetric object, e.g., only its axis).
+        """
+        return self.frame_head(feat).view(-1, 3, 3)
 
     def query_embedding(self, R_j_from_i: Tensor) -> Tensor:
         """Candidate rotations (..., 3, 3), OpenCV -> (..., E') rotation half of the energy.
 
         E' = hidden (the first-layer rotation half), followed with the warp energy by the
-        flattened warp matrix of each rotation (`model/warp.py`).
+        flattened warp matrix of each rotation (`model/warp.py`), and with the frame energy by
+        the flattened rotation itself.
         """
         R_in = R_j_from_i
         if self.config.rotation_input == "pytorch3d-row":
             R_in = opencv_to_official_rotation(R_j_from_i)
-        qe = self.head.query_embedding(R_in)
-        if not self.config.warp:
-            return qe
-        W = warp_matrix(R_j_from_i, self.map_size)
-        return torch.cat([qe, W.flatten(-2)], -1)
+        parts = [self.head.query_embedding(R_in)]
+        if self.config.warp:
+            parts.append(warp_matrix(R_j_from_i, self.map_size).flatten(-2))
+        if self.config.frame:
+            parts.append(R_j_from_i.flatten(-2))
+        return torch.cat(parts, -1)
+
+    def energy_terms(self, pair: Tensor, query: Tensor) -> dict[str, Tensor]:
+        """Pair halves (P, E) and rotation halves (Q, E') or (P, Q, E') -> each term's (P, Q)
+        energies: "mlp", then "warp" and "frame" where the model has them."""
+        h = self.config.hidden
+        terms = {"mlp": self.head(pair[:, :h], query[..., :h])}
+        start = h
+        if self.config.warp:
+            n = self.map_size**4
+            bilinear = _bilinear(pair[:, start : start + n], query[..., start : start + n])
+            terms["warp"] = self.warp_scale * bilinear
+            start += n
+        if self.config.frame:
+            terms["frame"] = _bilinear(pair[:, start : start + 9], query[..., start : start + 9])
+        return terms
 
     def score(self, pair: Tensor, query: Tensor) -> Tensor:
         """Pair halves (P, E) and rotation halves (Q, E') or (P, Q, E') -> energies (P, Q)."""
-        h = self.config.hidden
-        energies = self.head(pair[:, :h], query[..., :h])
-        if self.config.warp:
-            corr, W = pair[:, h:], query[..., h:]
-            warp = corr @ W.T if W.ndim == 2 else torch.einsum("pn,pqn->pq", corr, W)
-            energies = energies + self.warp_scale * warp
-        return energies
+        return sum(self.energy_terms(pair, query).values())
 
     def energies(self, feat_i: Tensor, feat_j: Tensor, R_j_from_i: Tensor) -> Tensor:
         """Features (P, D) x2 and rotations (Q, 3, 3) or (P, Q, 3, 3) -> energies (P, Q)."""
@@ -115,6 +152,11 @@ class RelPoseModel(nn.Module):
     def forward(self, images_i: Tensor, images_j: Tensor, R_j_from_i: Tensor) -> Tensor:
         """Images (P, 3, S, S) x2, rotations (Q | P×Q, 3, 3) -> energies (P, Q)."""
         return self.energies(self.encode(images_i), self.encode(images_j), R_j_from_i)
+
+
+def _bilinear(pair: Tensor, query: Tensor) -> Tensor:
+    """(P, n) with (Q, n) or (P, Q, n) -> (P, Q) inner products."""
+    return pair @ query.T if query.ndim == 2 else torch.einsum("pn,pqn->pq", pair, query)
 
 
 def _map_size(config: ModelConfig) -> int:
