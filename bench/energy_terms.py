@@ -21,13 +21,12 @@ import math
 import torch
 import torch.nn.functional as F
 
+from relpose_cli.eval.metrics import baseline_bands
 from relpose_cli.geometry.rotations import geodesic_distance, rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.warp import warp_matrix
 from relpose_cli.model.weights import load_model
 from relpose_cli.train.data import load_render_cache, to_network_input
-
-BANDS = ((0, 45), (45, 90), (90, 181))
 
 
 def main() -> None:
@@ -80,15 +79,13 @@ def main() -> None:
             for name, e in energies.items():
                 err = math.degrees(float(geodesic_distance(grid[e.argmax()], R)))
                 errors.setdefault(name, []).append(err)
-    base = torch.tensor(baselines)
-    masks = [(base >= lo) & (base < hi) for lo, hi in BANDS]
-    counts = ", ".join(
-        f"{lo}-{min(hi, 180)}°: {int(m.sum())}" for (lo, hi), m in zip(BANDS, masks, strict=True)
-    )
+    bands = baseline_bands(baselines)
+    masks = [m for _, m in bands]
+    counts = ", ".join(f"{label}: {int(m.sum())}" for label, m in bands)
     print(f"{args.pairs} pairs of {args.data}; baseline bands {counts}")
-    print("| energy | Acc@15 | Acc@30 | " + " | ".join(
-        f"Acc@30 {lo}-{min(hi, 180)}°" for lo, hi in BANDS) + " |")
-    print("|---|---|---|" + "---|" * len(BANDS))
+    print("| energy | Acc@15 | Acc@30 | " + " | ".join(f"Acc@30 {label}" for label, _ in bands)
+          + " |")
+    print("|---|---|---|" + "---|" * len(bands))
     for name, errs in errors.items():
         e = torch.tensor(errs)
         bands = " | ".join(f"{float((e[m] < 30).float().mean()):.3f}" for m in masks)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from relpose_cli.eval.metrics import accuracy
+from relpose_cli.eval.metrics import accuracy, baseline_bands
 from relpose_cli.geometry.rotations import geodesic_distance
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.inference.distribution import count_separated_modes, pair_distribution
@@ -43,10 +43,9 @@ def by_baseline(errors: list[float], baselines: list[float]) -> dict:
     """Accuracy of the same pairs grouped by their true relative rotation angle."""
     e, b = torch.tensor(errors), torch.tensor(baselines)
     rows = {}
-    for lo, hi in ((0, 45), (45, 90), (90, 181)):
-        sel = (b >= lo) & (b < hi)
+    for label, sel in baseline_bands(b):
         if sel.any():
-            rows[f"baseline {lo}-{min(hi, 180)}° ({int(sel.sum())} pairs)"] = {
+            rows[f"baseline {label} ({int(sel.sum())} pairs)"] = {
                 "acc15": accuracy(e[sel].numpy(), 15.0),
                 "acc30": accuracy(e[sel].numpy(), 30.0),
                 "median_err": float(e[sel].median()),

@@ -20,12 +20,13 @@ import math
 import torch
 import torch.nn.functional as F
 
+from relpose_cli.eval.metrics import baseline_bands
 from relpose_cli.geometry.rotations import geodesic_distance, rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
+from relpose_cli.inference.pairwise import encode_images
 from relpose_cli.model.weights import load_model
 from relpose_cli.train.data import load_render_cache, to_network_input
 
-BANDS = ((0, 45), (45, 90), (90, 181))
 UP = torch.tensor([0.0, 0.0, 1.0])
 
 
@@ -33,14 +34,9 @@ def angle_deg(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.acos((F.normalize(u, dim=-1) * v).sum(-1).clamp(-1, 1)))
 
 
-@torch.no_grad()
-def encode_all(model, images: torch.Tensor, batch: int = 128) -> torch.Tensor:
-    return torch.cat(
-        [
-            model.encode(to_network_input(images[s : s + batch], model.image_size))
-            for s in range(0, len(images), batch)
-        ]
-    )
+def encode_all(model, images: torch.Tensor) -> torch.Tensor:
+    """(M, S, S, 3) uint8 crops -> (M, D) features."""
+    return encode_images(model, to_network_input(images, model.image_size), batch=128)
 
 
 def main() -> None:
@@ -78,10 +74,10 @@ def main() -> None:
     print("| baseline | pairs | Acc@30 | median up error | up error < 15° | failures "
           "| failures with up error > 30° |")
     print("|---|---|---|---|---|---|---|")
-    for lo, hi in BANDS:
-        s = t[(t[:, 0] >= lo) & (t[:, 0] < hi)]
+    for label, mask in baseline_bands(t[:, 0]):
+        s = t[mask]
         fail = s[s[:, 1] >= 30]
-        print(f"| {lo}-{min(hi, 180)}° | {len(s)} | {float((s[:, 1] < 30).float().mean()):.3f} "
+        print(f"| {label} | {len(s)} | {float((s[:, 1] < 30).float().mean()):.3f} "
               f"| {float(s[:, 2].median()):.1f}° "
               f"| {float((s[:, 2] < 15).float().mean()):.2f} | {len(fail)} "
               f"| {float((fail[:, 2] > 30).float().mean()):.2f} |")

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from relpose_cli.eval.metrics import (
     accuracy,
     auc,
+    baseline_bands,
     pair_indices,
     relative_rotation_errors,
     rotation_errors,
@@ -85,3 +86,13 @@ def test_accuracy_and_auc_by_hand():
     assert math.isnan(accuracy(np.array([]), 15)) and math.isnan(auc(np.array([])))
     s = summarise_errors(e)
     assert {"acc15", "acc30", "auc30", "mean_error", "median_error"} <= set(s)
+
+
+def test_baseline_bands_split_every_angle_once_and_keep_half_turns():
+    bands = baseline_bands([0.0, 44.9, 45.0, 90.0, 179.0, 180.0])
+    assert [label for label, _ in bands] == ["0-45°", "45-90°", "90-180°"]
+    assert [m.tolist() for _, m in bands] == [
+        [True, True, False, False, False, False],
+        [False, False, True, False, False, False],
+        [False, False, False, True, True, True],
+    ]

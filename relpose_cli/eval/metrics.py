@@ -51,6 +51,13 @@ def rotation_errors(
     return np.degrees(geodesic_distance(_as_tensor(R_pred), _as_tensor(R_gt)).numpy())
 
 
+def baseline_bands(baselines_deg) -> list[tuple[str, torch.Tensor]]:
+    """(label, mask) of pairs by their true relative-rotation angle: 0-45°, 45-90°, 90-180°."""
+    b = torch.as_tensor(baselines_deg)
+    bounds = ((0, 45), (45, 90), (90, 181))
+    return [(f"{lo}-{min(hi, 180)}°", (b >= lo) & (b < hi)) for lo, hi in bounds]
+
+
 def accuracy(errors: np.ndarray, threshold: float) -> float:
     """Fraction of errors (degrees) strictly below `threshold` degrees; NaN for no errors.
 
