@@ -2,14 +2,16 @@
 
 import math
 
+import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
 from relpose_cli.config import ModelConfig, preset
-from relpose_cli.geometry.rotations import geodesic_distance
+from relpose_cli.geometry.rotations import geodesic_distance, random_rotations
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.relpose import RelPoseModel
 from relpose_cli.model.weights import init_from, save_checkpoint
+from relpose_cli.train.trainer import TrainStep
 
 CFG = ModelConfig(image_size=64, spatial_channels=8, hidden=32, warp=True, frame=True)
 
@@ -67,3 +69,35 @@ def test_init_from_a_warp_checkpoint_leaves_only_the_frame_head_fresh(tmp_path):
         "frame_head.0.bias", "frame_head.0.weight", "frame_head.2.bias", "frame_head.2.weight"
     ]
     assert preset("lite0-synthetic-frame").frame and not preset("lite0-synthetic").frame
+
+
+def test_up_weight_adds_the_cosine_loss_of_the_third_axis_to_the_up_axis():
+    model = _model(2)
+    trunk_acts = model.backbone.trunk(torch.randn(6, 3, 64, 64))
+    R = random_rotations(6, torch.Generator().manual_seed(4))
+    grid = healpix_grid(1)
+
+    def loss(weight: float) -> tuple[torch.Tensor, TrainStep]:
+        step = TrainStep(model, shared_negatives=True, up_weight=weight)
+        value, _ = step(trunk_acts, R, 3, 16, grid, torch.Generator().manual_seed(5))
+        return value, step
+
+    plain, _ = loss(0.0)
+    supervised, step = loss(0.5)
+    feats = model.features_from_map(model.backbone.tail(trunk_acts))
+    third = model.frame_axes(feats)[:, :, 2]
+    up_cam = R[:, :, 2]  # R @ (0, 0, 1): the object's +Z in each camera
+    cos = torch.nn.functional.cosine_similarity(third, up_cam, dim=-1)
+    assert torch.isclose(supervised - plain, 0.5 * (1 - cos).mean(), atol=1e-5)
+    assert step.parts["nll"] == pytest.approx(float(plain.detach()), abs=1e-5)
+    expected_deg = torch.rad2deg(torch.acos(cos.clamp(-1, 1))).mean()
+    assert step.parts["up_err"] == pytest.approx(float(expected_deg.detach()), abs=1e-3)
+    model.zero_grad()
+    (supervised - plain).backward()
+    assert model.frame_head[2].weight.grad.abs().sum() > 0
+
+
+def test_up_weight_needs_the_frame_energy():
+    no_frame = RelPoseModel(ModelConfig(**{**CFG.to_dict(), "frame": False}), False)
+    with pytest.raises(ValueError, match="frame"):
+        TrainStep(no_frame, up_weight=1.0)

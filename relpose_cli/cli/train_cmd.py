@@ -92,6 +92,13 @@ def command(
     tiny: Annotated[
         bool, typer.Option(help="Tiny random model without pretrained weights (smoke tests).")
     ] = False,
+    up_weight: Annotated[
+        float,
+        typer.Option(
+            help="With the frame energy: weight of a loss that aligns each image's third frame "
+            "axis with the object's up axis (+Z of the render's world; renders only, not CO3D)."
+        ),
+    ] = 0.0,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -112,7 +119,7 @@ def command(
     )
     cfg_model: ModelConfig = preset(preset_name)
     if tiny:
-        cfg_model = ModelConfig(image_size=32, spatial_channels=8, hidden=32)
+        cfg_model = ModelConfig(image_size=32, spatial_channels=8, hidden=32, frame=cfg_model.frame)
     overrides = {
         k: v
         for k, v in {"trainable_from": trainable_from, "image_size": image_size}.items()
@@ -122,6 +129,8 @@ def command(
         cfg_model = ModelConfig(**{**cfg_model.to_dict(), **overrides})
     if model_kind not in ("relpose", "regression"):
         raise RelposeError(f"--model must be relpose or regression, got {model_kind!r}")
+    if up_weight and (model_kind != "relpose" or not cfg_model.frame):
+        raise RelposeError("--up-weight needs the frame energy (--preset lite0-synthetic-frame)")
     if model_kind == "regression":
         from relpose_cli.model.regression import RegressionConfig, build_regression_model
 
@@ -155,6 +164,7 @@ def command(
         val_pairs=val_pairs,
         ckpt_every=ckpt_every,
         time_limit_min=time_limit,
+        up_weight=up_weight,
         seed=seed,
     )
     meta = {

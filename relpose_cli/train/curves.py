@@ -9,15 +9,20 @@ from relpose_cli.io import atomic_path
 
 
 def plot_learning_curve(log_csv: str | Path, out_png: str | Path) -> Path:
-    """Loss (left) and validation Acc@15/Acc@30 (right) against training step."""
+    """Loss (left) and validation Acc@15/Acc@30 (right) against training step.
+
+    The left panel shows the NLL column where the log has one (runs with `--up-weight` add an
+    up-axis term to "loss"); older logs' "loss" is the NLL itself.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = list(csv.DictReader(open(log_csv)))
-    steps = [int(r["step"]) for r in rows if r.get("loss")]
-    loss = [float(r["loss"]) for r in rows if r.get("loss")]
+    key = "nll" if any(r.get("nll") for r in rows) else "loss"
+    steps = [int(r["step"]) for r in rows if r.get(key)]
+    loss = [float(r[key]) for r in rows if r.get(key)]
     val = [r for r in rows if r.get("val_acc30")]
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
     a.plot(steps, loss)

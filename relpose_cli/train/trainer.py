@@ -47,22 +47,37 @@ class TrainConfig:
     val_pairs: int = 200
     ckpt_every: int = 250
     time_limit_min: float = 0.0  # 0 = no limit
+    up_weight: float = 0.0  # > 0: supervise the frame head's third axis with the object's up axis
     seed: int = 0
+
+
+# Object up axis in world coordinates: our renders turn every object z-up (data/meshes.py).
+UP = torch.tensor([0.0, 0.0, 1.0])
 
 
 class TrainStep(nn.Module):
     """One loss evaluation as a module, so DDP can wrap it.
 
     RelPose models get the NLL over candidate rotations; the regression baseline
-    (`--model regression`) the geodesic error of its predicted R_j_from_i.
+    (`--model regression`) the geodesic error of its predicted R_j_from_i. With `up_weight`
+    (frame models on renders only: CO3D's world frames have no common up) the loss adds
+    up_weight · (1 - cos) between each image's third frame axis and the object's up axis in
+    camera coordinates. `parts` keeps the last step's NLL and mean up error (degrees) for the log.
     """
 
     def __init__(
-        self, model: RelPoseModel | RegressionModel, shared_negatives: bool = False
+        self,
+        model: RelPoseModel | RegressionModel,
+        shared_negatives: bool = False,
+        up_weight: float = 0.0,
     ) -> None:
         super().__init__()
+        if up_weight and not getattr(model.config, "frame", False):
+            raise ValueError("up_weight needs a model with the frame energy (frame=True)")
         self.model = model
         self.shared_negatives = shared_negatives
+        self.up_weight = up_weight
+        self.parts: dict[str, float] = {}
 
     def forward(
         self,
@@ -98,7 +113,20 @@ class TrainStep(nn.Module):
         else:
             cands = candidate_rotations(R_rel, grid, candidates, generator)
             energies = m.energies(feats[gi], feats[gj], cands)
-        return nll_loss(energies), energies.detach()
+        loss = nll_loss(energies)
+        self.parts = {"nll": float(loss.detach())}
+        if self.up_weight:
+            cos = up_cosine(m, feats, R)
+            loss = loss + self.up_weight * (1 - cos).mean()
+            angle = torch.rad2deg(torch.acos(cos.detach().clamp(-1, 1)))
+            self.parts["up_err"] = float(angle.mean())
+        return loss, energies.detach()
+
+
+def up_cosine(model: RelPoseModel, feats: Tensor, R: Tensor) -> Tensor:
+    """Cosine between each image's third frame axis and the object's up axis in its camera."""
+    up_cam = R @ UP.to(R)  # (N, 3)
+    return torch.nn.functional.cosine_similarity(model.frame_axes(feats)[:, :, 2], up_cam, dim=-1)
 
 
 def _rank_world() -> tuple[int, int]:
@@ -139,6 +167,10 @@ def evaluate_pairs(
         feats = model.encode(to_network_input(bank.images[ids], model.image_size))
     regression = isinstance(model, RegressionModel)
     q = None if regression else model.query_embedding(grid)
+    up_err = None
+    if not regression and model.config.frame:
+        cos = up_cosine(model, feats, bank.R[ids])
+        up_err = float(torch.rad2deg(torch.acos(cos.clamp(-1, 1))).median())
     errs, nll, baselines = [], [], []
     for a, b in pairs:
         fa, fb = feats[where[a]][None], feats[where[b]][None]
@@ -159,6 +191,8 @@ def evaluate_pairs(
         "median_err": float(errs_t.median()),
         "nll": sum(nll) / len(nll) if nll else float("nan"),
     }
+    if up_err is not None:
+        out["up_err"] = up_err  # median angle of the third frame axis to the object's up axis
     if per_pair:
         out["errors"] = errs
         out["baselines"] = baselines
@@ -222,7 +256,8 @@ def train(
         elapsed0 = float(extra.get("elapsed", 0.0))
         logger.info("resumed from %s at step %d", resume, step)
 
-    runner: nn.Module = TrainStep(model, cfg.shared_negatives)
+    step_module = TrainStep(model, cfg.shared_negatives, cfg.up_weight)
+    runner: nn.Module = step_module
     if world > 1:
         runner = nn.parallel.DistributedDataParallel(runner)
     log_path = out / "log.csv"
@@ -238,9 +273,15 @@ def train(
         "val_acc30",
         "val_median_err",
         "val_nll",
+        "nll",
+        "up_err",
+        "val_up_err",
     ]
     logf = open(log_path, "w" if new_log else "a", newline="")
-    writer = csv.DictWriter(logf, fieldnames=fields)
+    if not new_log:  # keep the columns of the log being continued
+        with open(log_path, newline="") as f:
+            fields = next(csv.reader(f), fields)
+    writer = csv.DictWriter(logf, fieldnames=fields, extrasaction="ignore")
     if new_log:
         writer.writeheader()
     t_start = time.time()
@@ -253,7 +294,7 @@ def train(
         else None
     )
     run_meta = dict(meta or {}, train_config=asdict(cfg), world_size=world)
-    ema_loss, t_last, pairs_done = None, time.time(), 0
+    ema_loss, ema_parts, t_last, pairs_done = None, {}, time.time(), 0
 
     def checkpoint(name: str) -> None:
         if rank == 0 and isinstance(model, RegressionModel):
@@ -297,6 +338,8 @@ def train(
         pairs_done += cfg.batch_sequences * V * (V - 1)
         loss_value = float(loss.detach())
         ema_loss = loss_value if ema_loss is None else 0.98 * ema_loss + 0.02 * loss_value
+        for key, v in step_module.parts.items():
+            ema_parts[key] = v if key not in ema_parts else 0.98 * ema_parts[key] + 0.02 * v
         if task is not None:
             progress.update(
                 task, completed=step, description=f"training (loss {ema_loss:.3f}, K={k})"
@@ -311,6 +354,7 @@ def train(
                 "candidates": k,
                 "lr": opt.param_groups[1]["lr"],
                 "pairs_per_s": round(pairs_done * world / (now - t_last), 1),
+                **{key: round(v, 4) for key, v in ema_parts.items()},
             }
             t_last, pairs_done = now, 0
         if val_bank is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
