@@ -34,8 +34,8 @@ from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.inference.pairwise import encode_images
 from relpose_cli.model.weights import load_model
 from relpose_cli.train.data import load_render_cache, to_network_input
+from relpose_cli.train.trainer import UP  # the renders' object up axis, +Z
 
-UP = torch.tensor([0.0, 0.0, 1.0])
 KAPPAS = (3.0, 10.0, 30.0)  # weights of the oracle up term
 NOISE = 0.25  # std of the Gaussian added to the unit up axes for the noisy oracle (~16° median)
 

@@ -62,7 +62,8 @@ class TrainStep(nn.Module):
     (`--model regression`) the geodesic error of its predicted R_j_from_i. With `up_weight`
     (frame models on renders only: CO3D's world frames have no common up) the loss adds
     up_weight · (1 - cos) between each image's third frame axis and the object's up axis in
-    camera coordinates. `parts` keeps the last step's NLL and mean up error (degrees) for the log.
+    camera coordinates. For RelPose models `parts` keeps the last step's NLL and mean up error
+    (degrees) for the log.
     """
 
     def __init__(
