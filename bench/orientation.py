@@ -82,7 +82,7 @@ def main() -> None:
             R = val.R[b] @ val.R[a].T
             e = model.score(model.pair_embedding(feats[a][None], feats[b][None]), query)[0]
             pred = grid[e.argmax()]
-            up_a = val.R[a] @ UP
+            up_a = up_cam[a]
             for name, ups in (("exact", up_cam), ("noisy", noisy_up)):
                 agreement = (grid @ ups[a]) @ ups[b]  # (R u_a) · u_b for every candidate R
                 for k in KAPPAS:
@@ -114,23 +114,20 @@ def main() -> None:
     noise_deg = float(angle_deg(noisy_up, up_cam).median())
     print(f"\noracle up term: the model's energy + κ (R u_i)·u_j with the true up axes u, or with "
           f"noisy ones (median {noise_deg:.1f}° off): what knowing up would give at most")
-    print("| up axes | κ | Acc@15 | Acc@30 | " + " | ".join(
-        f"Acc@30 {label}" for label, _ in baseline_bands(t[:, 0])) + " |")
-    print("|---|---|---|---|" + "---|" * 3)
-    print(f"| none | 0 | {float((t[:, 1] < 15).float().mean()):.3f} "
-          f"| {float((t[:, 1] < 30).float().mean()):.3f} | " + " | ".join(
-              f"{float((t[mask, 1] < 30).float().mean()):.3f}"
-              for _, mask in baseline_bands(t[:, 0])) + " |")
-    for (name, k), errs in oracle.items():
-        err = torch.tensor(errs)
+    bands = baseline_bands(t[:, 0])
+    print("| up axes | κ | Acc@15 | Acc@30 | "
+          + " | ".join(f"Acc@30 {label}" for label, _ in bands) + " |")
+    print("|---|---|---|---|" + "---|" * len(bands))
+    table = [("none", 0.0, t[:, 1])] + [(n, k, torch.tensor(e)) for (n, k), e in oracle.items()]
+    for name, k, err in table:
         print(f"| {name} | {k:g} | {float((err < 15).float().mean()):.3f} "
-              f"| {float((err < 30).float().mean()):.3f} | " + " | ".join(
-                  f"{float((err[mask] < 30).float().mean()):.3f}"
-                  for _, mask in baseline_bands(t[:, 0])) + " |")
+              f"| {float((err < 30).float().mean()):.3f} | "
+              + " | ".join(f"{float((err[mask] < 30).float().mean()):.3f}" for _, mask in bands)
+              + " |")
 
     train = load_render_cache(args.train, args.train_sequences)
     X_train = encode_all(model, train.images)
-    up_train, up_val = train.R @ UP, val.R @ UP  # the object's up axis in camera coordinates
+    up_train, up_val = train.R @ UP, up_cam  # the object's up axis in camera coordinates
     c = model.backbone.out_channels
     print(f"\nridge probe: features -> up axis, fitted on {len(X_train)} crops of {args.train}, "
           f"scored on {len(feats)} crops of {args.val}")

@@ -103,9 +103,10 @@ class RelPoseModel(nn.Module):
         part of the input because the pooled feature alone barely encodes orientation.
 
         The frame energy of R_j_from_i is tr(Rᵀ A_j A_iᵀ) = Σ_k (R a_ik) · a_jk: large when R
-        carries image i's axes onto image j's, a matrix-Fisher term on SO(3). The axes are never
-        supervised; only their relative rotation is, so they may settle in any frame that is
-        consistent across views of an object (for a symmetric object, e.g., only its axis).
+        carries image i's axes onto image j's, a matrix-Fisher term on SO(3). By default only
+        their relative rotation is supervised, so they may settle in any frame that is
+        consistent across views of an object (for a symmetric object, e.g., only its axis);
+        `relpose train --up-weight` also ties the third axis to the object's up axis.
         """
         return self.frame_head(feat).view(-1, 3, 3)
 
