@@ -21,7 +21,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from relpose_cli.eval.metrics import baseline_bands
+from relpose_cli.eval.metrics import accuracy_row, baseline_bands
 from relpose_cli.geometry.rotations import geodesic_distance, rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.warp import warp_matrix
@@ -80,17 +80,14 @@ def main() -> None:
                 err = math.degrees(float(geodesic_distance(grid[e.argmax()], R)))
                 errors.setdefault(name, []).append(err)
     bands = baseline_bands(baselines)
-    masks = [m for _, m in bands]
     counts = ", ".join(f"{label}: {int(m.sum())}" for label, m in bands)
     print(f"{args.pairs} pairs of {args.data}; baseline bands {counts}")
     print("| energy | Acc@15 | Acc@30 | " + " | ".join(f"Acc@30 {label}" for label, _ in bands)
           + " |")
     print("|---|---|---|" + "---|" * len(bands))
     for name, errs in errors.items():
-        e = torch.tensor(errs)
-        bands = " | ".join(f"{float((e[m] < 30).float().mean()):.3f}" for m in masks)
-        print(f"| {name} | {float((e < 15).float().mean()):.3f} "
-              f"| {float((e < 30).float().mean()):.3f} | {bands} |")
+        print(f"| {name} | " + " | ".join(f"{x:.3f}" for x in accuracy_row(errs, baselines))
+              + " |")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import argparse
 
 import torch
 
-from relpose_cli.eval.metrics import baseline_bands
+from relpose_cli.eval.metrics import accuracy_row
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.weights import load_model
 from relpose_cli.train.data import load_render_cache
@@ -45,12 +45,9 @@ def main() -> None:
                     errors += r["errors"]
                     baselines += r["baselines"]
                     nll.append(r["nll"])
-            e = torch.tensor(errors)
-            bands = " / ".join(f"{float((e[m] < 30).float().mean()):.3f}"
-                               for _, m in baseline_bands(baselines))
-            print(f"| {name} | {data} | {float((e < 15).float().mean()):.3f} "
-                  f"| {float((e < 30).float().mean()):.3f} | {sum(nll) / len(nll):.2f} "
-                  f"| {bands} |", flush=True)
+            acc15, acc30, *bands = accuracy_row(errors, baselines)
+            print(f"| {name} | {data} | {acc15:.3f} | {acc30:.3f} | {sum(nll) / len(nll):.2f} "
+                  "| " + " / ".join(f"{x:.3f}" for x in bands) + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from relpose_cli.eval.metrics import baseline_bands
+from relpose_cli.eval.metrics import accuracy_row, baseline_bands
 from relpose_cli.geometry.rotations import (
     geodesic_distance,
     matrix_to_quaternion,
@@ -120,10 +120,8 @@ def main() -> None:
     print("|---|---|---|---|" + "---|" * len(bands))
     table = [("none", 0.0, t[:, 1])] + [(n, k, torch.tensor(e)) for (n, k), e in oracle.items()]
     for name, k, err in table:
-        print(f"| {name} | {k:g} | {float((err < 15).float().mean()):.3f} "
-              f"| {float((err < 30).float().mean()):.3f} | "
-              + " | ".join(f"{float((err[mask] < 30).float().mean()):.3f}" for _, mask in bands)
-              + " |")
+        print(f"| {name} | {k:g} | "
+              + " | ".join(f"{x:.3f}" for x in accuracy_row(err, t[:, 0])) + " |")
 
     train = load_render_cache(args.train, args.train_sequences)
     X_train = encode_all(model, train.images)

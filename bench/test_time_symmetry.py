@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from relpose_cli.eval.metrics import baseline_bands
+from relpose_cli.eval.metrics import accuracy_row, baseline_bands
 from relpose_cli.geometry.rotations import geodesic_distance, rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.weights import load_model
@@ -81,10 +81,8 @@ def main() -> None:
           + " |")
     print("|---|---|---|" + "---|" * len(bands))
     for name, errs in errors.items():
-        e = torch.tensor(errs)
-        cells = " | ".join(f"{float((e[m] < 30).float().mean()):.3f}" for _, m in bands)
-        print(f"| {name} | {float((e < 15).float().mean()):.3f} "
-              f"| {float((e < 30).float().mean()):.3f} | {cells} |", flush=True)
+        print(f"| {name} | " + " | ".join(f"{x:.3f}" for x in accuracy_row(errs, baselines))
+              + " |")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from relpose_cli.eval.metrics import (
     accuracy,
+    accuracy_row,
     auc,
     baseline_bands,
     pair_indices,
@@ -96,3 +97,11 @@ def test_baseline_bands_split_every_angle_once_and_keep_half_turns():
         [False, False, True, False, False, False],
         [False, False, False, True, True, True],
     ]
+
+
+def test_accuracy_row_is_overall_then_per_band_with_nan_for_an_empty_band():
+    errors = [10.0, 20.0, 40.0, 14.0]
+    baselines = [10.0, 30.0, 100.0, 120.0]  # two pairs 0-45°, none 45-90°, two 90-180°
+    row = accuracy_row(errors, baselines)
+    assert row[:2] == [0.5, 0.75]
+    assert row[2] == 1.0 and np.isnan(row[3]) and row[4] == 0.5

@@ -58,6 +58,14 @@ def baseline_bands(baselines_deg) -> list[tuple[str, torch.Tensor]]:
     return [(f"{lo}-{min(hi, 180)}°", (b >= lo) & (b < hi)) for lo, hi in bounds]
 
 
+def accuracy_row(errors_deg, baselines_deg) -> list[float]:
+    """Acc@15 and Acc@30 over all pairs, then Acc@30 within each `baseline_bands` band (NaN
+    where a band is empty): the row the benches print for each model or energy."""
+    e = np.asarray(errors_deg, dtype=np.float64)
+    bands = [accuracy(e[m.numpy()], 30) for _, m in baseline_bands(baselines_deg)]
+    return [accuracy(e, 15), accuracy(e, 30), *bands]
+
+
 def accuracy(errors: np.ndarray, threshold: float) -> float:
     """Fraction of errors (degrees) strictly below `threshold` degrees; NaN for no errors.
 
