@@ -1,6 +1,7 @@
 """The energy model: positional encoding layout, shapes, checkpoints, official-checkpoint loader."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -78,56 +79,126 @@ def test_official_rotation_conversion_matches_co3d_row_convention():
     )
 
 
-def _official_state_dict(layout: str) -> dict:
+class OfficialRelPose(torch.nn.Module):
+    """The official RelPose module class re-created from its published layout, for fixtures.
+
+    Every tensor of its state dict has the official name, shape and dtype: the antialiased
+    ResNet-50 trunk as `feature_extractor` (children up to the average pool), `embed_feature`
+    Linear(4096, 256), `embed_query` Linear(144, 256), `layers` (v1: LeakyReLU, Linear,
+    LeakyReLU, Linear, Linear(1); v2, the current release, adds a LeakyReLU before the last
+    Linear) and the buffer `embedding` = (2 ** arange(8)).reshape(1, 1, -1), int64.
+    Its forward is the official one: logits of query rotations in the row-vector CO3D frame.
+    """
+
+    def __init__(self, layout: str) -> None:
+        super().__init__()
+        import antialiased_cnns
+
+        net = antialiased_cnns.resnet50(pretrained=False)
+        self.feature_extractor = torch.nn.Sequential(*list(net.children())[:-1])
+        self.register_buffer("embedding", (2 ** torch.arange(8)).reshape(1, 1, -1))
+        self.embed_feature = torch.nn.Linear(2048 * 2, 256)
+        self.embed_query = torch.nn.Linear(8 * 2 * 9, 256)
+        layers = [torch.nn.LeakyReLU(), torch.nn.Linear(256, 256),
+                  torch.nn.LeakyReLU(), torch.nn.Linear(256, 256)]
+        if layout == "v2":
+            layers.append(torch.nn.LeakyReLU())
+        layers.append(torch.nn.Linear(256, 1))
+        self.layers = torch.nn.Sequential(*layers)
+
+    def forward(self, images1, images2, queries):
+        """images (B, 3, 224, 224), queries (B, Q, 3, 3) -> logits (B, Q)."""
+        f = torch.cat([self.feature_extractor(images1), self.feature_extractor(images2)], 1)
+        x = queries.reshape(queries.shape[0], -1, 9)
+        embed = (x[..., None] * self.embedding).view(*x.shape[:-1], -1)
+        pe = torch.cat((embed.sin(), embed.cos()), dim=-1)
+        out = self.layers(self.embed_feature(f.reshape(len(f), -1)).unsqueeze(1)
+                          + self.embed_query(pe))
+        return out.reshape(len(f), -1)
+
+
+def _official_checkpoint(tmp_path, layout: str, wrap: bool = True):
+    """(module, path) of a checkpoint saved the way the official trainer saves one."""
     pytest.importorskip("antialiased_cnns")
-    import antialiased_cnns
-
     torch.manual_seed(0)
-    net = antialiased_cnns.resnet50(pretrained=False, filter_size=4)
-    fe = torch.nn.Sequential(*list(net.children())[:-1])
-    state = {f"module.feature_extractor.{k}": v for k, v in fe.state_dict().items()}
-    state["module.embed_feature.weight"] = torch.randn(256, 4096) * 0.01
-    state["module.embed_feature.bias"] = torch.randn(256) * 0.01
-    state["module.embed_query.weight"] = torch.randn(256, 144) * 0.1
-    state["module.embed_query.bias"] = torch.randn(256) * 0.1
-    names = ["1", "3", "5"] if layout == "v2" else ["1", "3", "4"]
-    for n, (o, i) in zip(names, [(256, 256), (256, 256), (1, 256)], strict=True):
-        state[f"module.layers.{n}.weight"] = torch.randn(o, i) * 0.1
-        state[f"module.layers.{n}.bias"] = torch.randn(o) * 0.1
-    state["module.embedding"] = 2.0 ** torch.arange(8, dtype=torch.float32)
-    return state
+    net = OfficialRelPose(layout).eval()
+    with torch.no_grad():  # random heads give energies that vary over rotations
+        for lin in [net.embed_feature, net.embed_query, *net.layers[1::2]]:
+            lin.weight.normal_(0, 0.1 if lin is not net.embed_feature else 0.01)
+    state = (torch.nn.DataParallel(net) if wrap else net).state_dict()
+    path = tmp_path / f"ckpt_{layout}.pth"
+    torch.save({"state_dict": state, "iteration": 1000, "epoch": 3, "elapsed": 12.5}, path)
+    return net, path
 
 
-def _reference_official_energy(state: dict, layout: str, f1, f2, R_official):
-    """The official forward written out from the key layout (independent of our modules)."""
-    s = {k.removeprefix("module."): v for k, v in state.items()}
-    x = R_official.reshape(-1, 9, 1) * s["embedding"]
-    pe = torch.cat([torch.sin(x.flatten(1)), torch.cos(x.flatten(1))], -1)
-    h = torch.cat([f1, f2], -1) @ s["embed_feature.weight"].T + s["embed_feature.bias"]
-    h = h + pe @ s["embed_query.weight"].T + s["embed_query.bias"]
-    act = torch.nn.functional.leaky_relu
-    h = act(h) @ s["layers.1.weight"].T + s["layers.1.bias"]
-    h = act(h) @ s["layers.3.weight"].T + s["layers.3.bias"]
-    if layout == "v2":
-        h = act(h) @ s["layers.5.weight"].T + s["layers.5.bias"]
-    else:
-        h = h @ s["layers.4.weight"].T + s["layers.4.bias"]
-    return h[:, 0]
-
-
-@pytest.mark.parametrize("layout", ["v2", "v1"])
-def test_official_loader_strict_both_layouts(tmp_path, layout):
-    state = _official_state_dict(layout)
-    torch.save({"state_dict": state}, tmp_path / "official.pth")
-    model = load_model(tmp_path / "official.pth")
+@pytest.mark.parametrize("layout,wrap", [("v2", True), ("v1", True), ("v2", False)])
+def test_official_checkpoint_loads_and_matches_its_own_forward(tmp_path, layout, wrap):
+    net, path = _official_checkpoint(tmp_path, layout, wrap)
+    state = torch.load(path, weights_only=True)["state_dict"]
+    key = "module.embedding" if wrap else "embedding"
+    assert state[key].shape == (1, 1, 8) and state[key].dtype == torch.int64
+    model = load_model(path)
     assert model.config.head_layout == layout and model.config.rotation_input == "pytorch3d-row"
-    f1, f2 = torch.randn(1, 2048), torch.randn(1, 2048)
-    R = random_rotations(5, torch.Generator().manual_seed(0))
+    images = torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(1))
+    # 300 second cameras in CO3D's row-vector PyTorch3D form, the first at the identity; the
+    # official query is R1ᵀ R2, ours the OpenCV R_2_from_1 = R2_cv R1_cvᵀ with R_cv = F Rᵀ.
+    R2 = random_rotations(300, torch.Generator().manual_seed(2))
+    R1 = torch.eye(3, dtype=R2.dtype).expand_as(R2)
+    R_2_from_1 = (FLIP.to(R2) @ R2.transpose(-1, -2)) @ (FLIP.to(R2) @ R1.transpose(-1, -2)).mT
     with torch.no_grad():
-        ours = model.energies(f1, f2, R)[0]
-    ref = _reference_official_energy(state, layout, f1, f2, opencv_to_official_rotation(R))
-    assert torch.allclose(ours, ref, atol=1e-4)
+        ref = net(images[:1], images[1:], (R1.mT @ R2).float()[None])[0]
+        feats = model.encode(images)
+        ours = model.energies(feats[:1], feats[1:], R_2_from_1.float())[0]
+    corr = torch.corrcoef(torch.stack([ours.double(), ref.double()]))[0, 1]
+    assert ref.std() > 1e-3 and corr > 0.999
+    assert torch.allclose(ours, ref, atol=1e-4, rtol=1e-4)
+
+
+def test_official_bare_state_dict_and_float_bases_load(tmp_path):
+    net, _ = _official_checkpoint(tmp_path, "v2", wrap=False)
+    state = net.state_dict()
+    torch.save(state, tmp_path / "bare.pth")
+    assert load_model(tmp_path / "bare.pth").config.head_layout == "v2"
+    state["embedding"] = 2.0 ** torch.arange(8, dtype=torch.float32)  # the flat float form
+    model = load_official(state)
+    assert torch.equal(model.head.encoding.embedding, 2.0 ** torch.arange(8.0))
+
+
+def test_official_checkpoint_errors_are_one_line(tmp_path):
+    net, _ = _official_checkpoint(tmp_path, "v2", wrap=False)
+    state = net.state_dict()
     broken = dict(state)
-    broken.pop("module.embed_query.bias")
+    broken.pop("embed_query.bias")
     with pytest.raises(RelposeError, match="missing keys"):
         load_official(broken)
+    with pytest.raises(RelposeError, match="embedding has shape"):
+        load_official({**state, "embedding": torch.ones(2, 8)})
+    with pytest.raises(RelposeError, match="embedding"):
+        load_official({k: v for k, v in state.items() if k != "embedding"})
+
+
+def test_official_checkpoint_through_the_cli(tmp_path):
+    """`relpose pairwise --weights` on an official checkpoint scores rotations as its forward."""
+    import json
+
+    import numpy as np
+    from typer.testing import CliRunner
+
+    from relpose_cli.cli.app import app
+    from relpose_cli.data.images import make_crop, read_image, to_tensor
+
+    net, path = _official_checkpoint(tmp_path, "v1")
+    a, b = sorted((Path(__file__).parent.parent / "sample_images" / "mug" / "images").glob("*"))[:2]
+    R2 = random_rotations(300, torch.Generator().manual_seed(3))  # CO3D row-vector, R1 = I
+    R_2_from_1 = FLIP.to(R2) @ R2.transpose(-1, -2) @ FLIP.to(R2)
+    np.save(tmp_path / "r.npy", R_2_from_1.numpy())
+    out = tmp_path / "out.json"
+    res = CliRunner().invoke(app, ["pairwise", str(a), str(b), "--weights", str(path),
+                                   "--samples", "500", "--rotations", str(tmp_path / "r.npy"),
+                                   "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    ours = torch.tensor([r["energy"] for r in json.loads(out.read_text())["rotations"]])
+    images = to_tensor([make_crop(read_image(p), None, 224)[0] for p in (a, b)])
+    with torch.no_grad():
+        ref = net(images[:1], images[1:], R2.float()[None])[0]
+    assert torch.corrcoef(torch.stack([ours.double(), ref.double()]))[0, 1] > 0.999

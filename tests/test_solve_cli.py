@@ -63,6 +63,7 @@ def test_solve_writes_all_outputs(tmp_path, weights):
     assert (tmp_path / "colmap" / "images.txt").is_file()
     assert (tmp_path / "cams.ply").is_file()
     assert "Acc@15" in res.output and "yaw" in res.output
+    assert "camera 0 = I" in res.output.replace("\n", " ")
 
 
 def test_register_keeps_old_cameras(tmp_path, weights):

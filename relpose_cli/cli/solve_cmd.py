@@ -121,12 +121,13 @@ def _report(cams, acc: dict[float, float] | None) -> None:
     from relpose_cli.geometry.rotations import euler_yaw_pitch_roll
 
     ypr = np.degrees(euler_yaw_pitch_roll(torch.as_tensor(cams.R)).numpy())
-    table = Table(title="Recovered rotations (degrees, OpenCV R_cam_from_world; camera 1 = I)")
-    for col in ("image", "yaw", "pitch", "roll", "confidence"):
+    table = Table(title="Recovered rotations (degrees, OpenCV R_cam_from_world; camera 0 = I)")
+    for col in ("camera", "image", "yaw", "pitch", "roll", "confidence"):
         table.add_column(col, justify="left" if col == "image" else "right")
     for k, name in enumerate(cams.names):
         y, p, r = ypr[k]
-        table.add_row(name, f"{y:.1f}", f"{p:.1f}", f"{r:.1f}", f"{cams.confidence[k]:.2f}")
+        table.add_row(str(k), name, f"{y:.1f}", f"{p:.1f}", f"{r:.1f}",
+                      f"{cams.confidence[k]:.2f}")
     console.print(table)
     if acc is not None:
         console.print(

@@ -197,7 +197,7 @@ def _mask_boxes(folder: Path, names: list[str], sizes, orients) -> list[Box]:
 def _as_matrix(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise RelposeError(f"{what} must be numbers with shape {shape}") from None
     if a.shape != shape or not np.all(np.isfinite(a)):
         raise RelposeError(f"{what} must be finite numbers with shape {shape}, got {a.shape}")
@@ -219,10 +219,11 @@ def read_gt(path: Path, names: list[str]) -> dict[str, GtCamera]:
         if not isinstance(fr, dict) or not isinstance(fr.get("file"), str):
             raise RelposeError(f"{where}: missing 'file'")
         name = Path(fr["file"]).name
-        try:
-            width, height = int(fr["width"]), int(fr["height"])
-        except (KeyError, TypeError, ValueError):
-            raise RelposeError(f"{where}: 'width' and 'height' must be integers") from None
+        size = [fr.get("width"), fr.get("height")]
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) and 0 < v < 10**6
+                   and float(v).is_integer() for v in size):
+            raise RelposeError(f"{where}: 'width' and 'height' must be positive integers")
+        width, height = int(size[0]), int(size[1])
         R = _as_matrix(fr.get("R"), (3, 3), f"{where}.R")
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
             raise RelposeError(f"{where}.R is not a rotation matrix")

@@ -203,7 +203,7 @@ def check_box(box: Sequence[float], width: int, height: int, name: str = "image"
     """
     try:
         vals = [float(v) for v in box]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         msg = f"box for {name} must be 4 numbers [x1, y1, x2, y2], got {box!r}"
         raise RelposeError(msg) from None
     if len(vals) != 4 or not all(math.isfinite(v) for v in vals):

@@ -11,6 +11,7 @@ so an interrupted export never leaves a half-written model.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import shutil
 import tempfile
@@ -162,7 +163,11 @@ def write_colmap(
 def _data_lines(path: Path) -> list[str]:
     if not path.is_file():
         raise RelposeError(f"COLMAP model file not found: {path}")
-    return [ln.rstrip("\n\r") for ln in path.read_text(encoding="utf-8").splitlines()]
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise RelposeError(f"{path.name} is not UTF-8 text (byte {e.start})") from None
+    return [ln.rstrip("\n\r") for ln in text.splitlines()]
 
 
 def _parse_cameras(path: Path) -> dict[int, tuple[int, int, float]]:
@@ -187,6 +192,11 @@ def _parse_cameras(path: Path) -> dict[int, tuple[int, int, float]]:
             raise RelposeError(f"{path.name} line {k}: too few parameters for {model}")
         fx = params[0]
         fy = params[1] if nf == 2 else fx
+        if not (0 < w < 10**6 and 0 < h < 10**6 and 0 < fx < 1e12 and 0 < fy < 1e12):
+            raise RelposeError(f"{path.name} line {k}: the image size and focal lengths must be "
+                               f"positive and finite: {ln!r}")
+        if cid in out:
+            raise RelposeError(f"{path.name} line {k}: camera id {cid} appears twice")
         if abs(fx - fy) > 1e-6 * max(fx, fy):
             logger.warning("camera %d has fx != fy; using their mean", cid)
         if model not in ("SIMPLE_PINHOLE", "PINHOLE"):
@@ -215,6 +225,15 @@ def _read_text_model(folder: Path) -> Cameras:
             raise RelposeError(f"{path.name} line {k}: cannot parse image {ln!r}") from None
         if cid not in cams:
             raise RelposeError(f"{path.name} line {k}: unknown camera id {cid}")
+        norm = float(np.linalg.norm(vals[:4]))
+        if not (math.isfinite(norm) and norm > 1e-8):
+            raise RelposeError(f"{path.name} line {k}: the quaternion {vals[:4]} is not a rotation")
+        if not all(math.isfinite(v) for v in vals[4:]):
+            raise RelposeError(f"{path.name} line {k}: the translation {vals[4:]} is not finite")
+        if any(r[0] == iid or r[3] == name for r in rows):
+            raise RelposeError(f"{path.name} line {k}: image id {iid} or name {name!r} appears "
+                               "twice")
+        vals[:4] = [v / norm for v in vals[:4]]
         rows.append((iid, vals, cid, name))
         k += 1  # the POINTS2D line that follows every image line
     if not rows:

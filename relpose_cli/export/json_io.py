@@ -91,7 +91,7 @@ def _field(obj: dict[str, Any], key: str, where: str) -> Any:
 def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise RelposeError(f"{where} must be numbers of shape {list(shape)}") from None
     if a.shape != shape:
         raise RelposeError(f"{where} must have shape {list(shape)}, got {list(a.shape)}")
@@ -101,7 +101,7 @@ def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
 
 
 def _positive(value: Any, where: str, integer: bool = False) -> float:
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and abs(value) < 1e300
     if ok and integer:
         ok = float(value).is_integer()
     if not ok or not math.isfinite(value) or value <= 0:

@@ -6,7 +6,9 @@ Our format is a `torch.save`d dict::
      "meta": {"training_data": ..., "command": ..., "steps": ..., ...}}
 
 Tensors may be stored in float16 to keep the bundled file small; they load as float32.
-Official checkpoints are `{"state_dict": ...}` with `module.` prefixes and the paper's key names.
+Official checkpoints are what the official trainer saves: `{"state_dict": ..., "iteration", ...}`
+(or a bare state dict), keys with or without `module.` prefixes, the paper's key names, and the
+positional-encoding bases as a (1, 1, 8) integer buffer.
 """
 
 from __future__ import annotations
@@ -138,8 +140,10 @@ def load_model(path: str | Path | None = None) -> RelPoseModel:
             raise RelposeError(f"checkpoint {path} is missing its {e} entry") from None
         model = RelPoseModel(config, pretrained_backbone=False)
         _load_strict(model, state, path)
-    elif "state_dict" in data:
+    elif isinstance(data.get("state_dict"), dict):
         model = load_official(data["state_dict"], path)
+    elif _looks_official(data):  # a bare state dict, which the official trainer also reads
+        model = load_official(data, path)
     else:
         raise RelposeError(
             f"checkpoint {path}: neither a relpose nor an official RelPose checkpoint"
@@ -159,6 +163,26 @@ def official_head_layout(state: dict) -> str:
     raise RelposeError("official checkpoint has neither layers.5 nor layers.4: not a RelPose head")
 
 
+def _looks_official(state: dict) -> bool:
+    return any(str(k).removeprefix("module.") == "embed_query.weight" for k in state)
+
+
+def official_bases(value, path: Path | str) -> torch.Tensor:
+    """The positional-encoding bases as the official module saves them -> float (L,).
+
+    The official class registers `(2 ** torch.arange(L)).reshape(1, 1, -1)`: shape (1, 1, L),
+    integer dtype. Older exports and our own fixtures hold a float (L,); both are accepted.
+    """
+    if not isinstance(value, torch.Tensor) or value.dim() not in (1, 3) or value.numel() == 0 \
+            or value.numel() != value.shape[-1]:
+        shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+        raise RelposeError(
+            f"checkpoint {path} does not match the architecture: embedding has shape {shape}, "
+            "expected (1, 1, L) or (L,)"
+        )
+    return value.reshape(-1).to(torch.float32)
+
+
 def load_official(state: dict, path: Path | str = "<state dict>") -> RelPoseModel:
     """Build the paper's model (ResNet-50-AA, concat pair encoder) from an official state dict.
 
@@ -166,20 +190,27 @@ def load_official(state: dict, path: Path | str = "<state dict>") -> RelPoseMode
     `embed_feature`/`embed_query`/`layers`/`embedding` to the head. The network keeps seeing the
     row-vector CO3D rotation it was trained on; our OpenCV R_2_from_1 is converted on the way in.
     """
-    state = {k.removeprefix("module."): v for k, v in state.items()}
+    state = {str(k).removeprefix("module."): v for k, v in state.items()}
+    if "embedding" not in state:
+        raise RelposeError(f"checkpoint {path} does not match the architecture: "
+                           "missing keys ['embedding'] (the positional-encoding bases)")
+    bases = official_bases(state["embedding"], path)
     config = ModelConfig(
         backbone="resnet50-aa",
         image_size=224,
         pair_encoder="concat",
+        num_bases=bases.numel(),
         head_layout=official_head_layout(state),
         rotation_input="pytorch3d-row",
     )
     renamed = {}
     for k, v in state.items():
+        if not isinstance(v, torch.Tensor):
+            raise RelposeError(f"checkpoint {path}: entry {k} is not a tensor")
         if k.startswith("feature_extractor."):
             renamed["backbone." + k] = v
         elif k == "embedding":
-            renamed["head.encoding.embedding"] = v
+            renamed["head.encoding.embedding"] = bases
         else:
             renamed["head." + k] = v
     model = RelPoseModel(config, pretrained_backbone=False)
