@@ -295,9 +295,16 @@ class Renderer:
         return g
 
     def render(
-        self, obj: RenderObject, cam: Camera, lights: Lights, near: float = 0.05, far: float = 50.0
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Rasterise `obj` -> RGB (H, W, 3) uint8 and coverage alpha (H, W) float32 in [0, 1]."""
+        self, obj: RenderObject, cam: Camera, lights: Lights, near: float = 0.05, far: float = 50.0,
+        with_depth: bool = False,
+    ) -> tuple[np.ndarray, ...]:
+        """Rasterise `obj` -> RGB (H, W, 3) uint8 and coverage alpha (H, W) float32 in [0, 1].
+
+        with_depth also returns the camera-frame depth z (H, W) float32 of each pixel centre's
+        nearest surface (inf where no surface), read from the depth buffer (needs samples=0).
+        """
+        if with_depth and self.samples:
+            raise RelposeError("depth read-back needs a renderer without MSAA (samples=0)")
         gpu = self.upload(obj)
         W, H = int(cam.width), int(cam.height)
         ms, out = self._fbo(W, H)
@@ -338,7 +345,15 @@ class Renderer:
         if out is not ms:
             ctx.copy_framebuffer(out, ms)
         buf = np.frombuffer(out.read(components=4), np.uint8).reshape(H, W, 4)
-        return buf[..., :3].copy(), buf[..., 3].astype(np.float32) / 255.0
+        rgb, alpha = buf[..., :3].copy(), buf[..., 3].astype(np.float32) / 255.0
+        if not with_depth:
+            return rgb, alpha
+        d = np.frombuffer(ms.read(attachment=-1, components=1, dtype="f4"), np.float32)
+        ndc = 2.0 * d.reshape(H, W).astype(np.float64) - 1.0  # = a + b / z, see `depth` above
+        a, b = (far + near) / (far - near), -2 * far * near / (far - near)
+        with np.errstate(divide="ignore"):
+            z = np.where(d.reshape(H, W) < 1.0, b / (ndc - a), np.inf)
+        return rgb, alpha, z.astype(np.float32)
 
 
 _RENDERER: Renderer | None = None
