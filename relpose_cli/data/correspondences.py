@@ -64,7 +64,10 @@ def backproject(depth: np.ndarray, cam: Camera, pixels: np.ndarray) -> np.ndarra
     rays = np.stack([(pixels[:, 0] - cam.cx) / cam.fx, (pixels[:, 1] - cam.cy) / cam.fy,
                      np.ones(len(pixels))], 1)
     x_cam = rays * z[:, None]
-    return (x_cam - np.asarray(cam.t, np.float64)) @ np.asarray(cam.R, np.float64)
+    X = np.full_like(x_cam, np.nan)  # nan off the object
+    on = np.isfinite(z)
+    X[on] = (x_cam[on] - np.asarray(cam.t, np.float64)) @ np.asarray(cam.R, np.float64)
+    return X
 
 
 def grid_pixels(depth: np.ndarray, stride: int) -> np.ndarray:
