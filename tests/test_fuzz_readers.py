@@ -8,10 +8,12 @@ kept as explicit regression tests at the end.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import io
 import json
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +111,16 @@ def _photo_folder(root: Path) -> list[str]:
     for k, n in enumerate(names):
         (root / "images" / n).write_bytes(_photo(k))
     return names
+
+
+@contextlib.contextmanager
+def _photo_folder_with(file: str, doc: Any) -> Iterator[Path]:
+    """A temporary photo folder with `doc` written as its `file` (bboxes.json, ...)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        _photo_folder(root)
+        (root / file).write_text(_dumps(doc))
+        yield root
 
 
 def _load_everything(root: Path):
@@ -243,10 +255,7 @@ VALID_GT = {
 @FUZZ
 @given(doc=mutated(VALID_BOXES_MAP) | mutated(VALID_BOXES_LIST) | JSON)
 def test_bboxes_json_reader(doc):
-    with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp)
-        _photo_folder(root)
-        (root / "bboxes.json").write_text(_dumps(doc))
+    with _photo_folder_with("bboxes.json", doc) as root:
         ps = works_or_one_line(_load_everything, root)
         if ps is not None and ps.boxes is not None:
             for (x1, y1, x2, y2), (w, h) in zip(ps.boxes, ps.sizes, strict=True):
@@ -256,10 +265,7 @@ def test_bboxes_json_reader(doc):
 @FUZZ
 @given(doc=mutated(VALID_GT) | JSON)
 def test_cameras_gt_reader(doc):
-    with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp)
-        _photo_folder(root)
-        (root / "cameras_gt.json").write_text(_dumps(doc))
+    with _photo_folder_with("cameras_gt.json", doc) as root:
         ps = works_or_one_line(load_photo_set, root)
         if ps is not None and ps.gt:
             for cam in ps.gt.values():

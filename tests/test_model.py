@@ -194,7 +194,8 @@ def test_official_checkpoint_through_the_cli(tmp_path):
     np.save(tmp_path / "r.npy", R_2_from_1.numpy())
     out = tmp_path / "out.json"
     res = CliRunner().invoke(app, ["pairwise", str(a), str(b), "--weights", str(path),
-                                   "--samples", "500", "--rotations", str(tmp_path / "r.npy"),
+                                   "--samples", "500", "--box", "whole",
+                                   "--rotations", str(tmp_path / "r.npy"),
                                    "--json", str(out)])
     assert res.exit_code == 0, res.output
     ours = torch.tensor([r["energy"] for r in json.loads(out.read_text())["rotations"]])

@@ -53,7 +53,8 @@ def _dist_env() -> tuple[int, int] | None:
 
 
 def _make_dataset(dataset: str, root: Path | None, categories: list[str], split: str,
-                  subset: str | None, image_size: int, seed: int, objects: int, views: int):
+                  subset: str | None, image_size: int, seed: int, objects: int, views: int,
+                  box: str = "whole"):
     if dataset == "co3d":
         from relpose_cli.data.co3d import Co3dDataset
 
@@ -63,7 +64,7 @@ def _make_dataset(dataset: str, root: Path | None, categories: list[str], split:
     if dataset == "folder":
         if root is None:
             raise RelposeError("--dataset folder needs --root DIR (a folder with cameras_gt.json)")
-        return ev.FolderDataset(root)
+        return ev.FolderDataset(root, box=box)
     if dataset == "synthetic":
         return ev.synthetic_dataset(objects, views, image_size, seed, categories or None)
     raise RelposeError(f"unknown dataset {dataset!r}; use co3d, synthetic or folder")
@@ -178,6 +179,9 @@ def main(
              "JSONs with `relpose eval merge`. Under torchrun (`torchrun --nproc_per_node M -- "
              "SCRIPT eval ...`; the `--` stops torchrun reading --n) ranks shard themselves "
              "and rank 0 writes the merged outputs.")] = None,
+    box: Annotated[str, typer.Option("--box", help="folder: photo sets without bboxes.json or "
+                                     "masks/ get automatic boxes (auto) or the whole image.")
+                   ] = "auto",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or tables.")] = False,
 ) -> None:
     """Evaluate rotation accuracy (Acc@15 / Acc@30 of every ordered pair's relative rotation).
@@ -199,6 +203,9 @@ def main(
                         extra={"split": split, "subset": subset, "categories": categories,
                                "iterations": iterations, "samples": samples})
     cfg.check()
+    from relpose_cli.data.autobox import check_mode
+
+    box = check_mode(box)
     model, regression = _load_models(methods, weights, regression_weights)
     size = image_size or (model.image_size if model is not None else
                           regression.image_size if regression is not None else 224)
@@ -208,7 +215,7 @@ def main(
 
         cfg.extra["model"] = model_id(model)
     data = _make_dataset(dataset, root, _split_list(categories), split, subset, size, seed,
-                         objects, views)
+                         objects, views, box)
     estimator = ev.model_estimator(model, regression, iterations, samples)
     seqs = ev.shard_sequences(data.sequences(), shard_t)
     with progress(quiet or (dist is not None and dist[0] != 0)) as bar:

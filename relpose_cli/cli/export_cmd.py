@@ -10,6 +10,7 @@ import typer
 from relpose_cli.cli.common import console, handle_errors
 from relpose_cli.errors import RelposeError
 from relpose_cli.geometry.cameras import Cameras
+from relpose_cli.log import logger
 
 WRITERS = ("json", "colmap", "ply", "nerfstudio", "plot", "html")
 READERS = ("json", "colmap")
@@ -43,7 +44,7 @@ def _check_out(out: Path, to: str, force: bool) -> None:
 
 
 def _write(cams: Cameras, to: str, out: Path, shared_camera: bool, binary: bool,
-           scale: float | None, images_root: Path | None) -> Path:
+           scale: float | None, images_root: Path | None, source: Path | None = None) -> Path:
     if to == "json":
         from relpose_cli.export.json_io import write_cameras
 
@@ -65,9 +66,27 @@ def _write(cams: Cameras, to: str, out: Path, shared_camera: bool, binary: bool,
 
         thumbs = load_thumbnails(cams, images_root) if images_root is not None else None
         return write_plot(cams, out, scale=scale, thumbnails=thumbs)
-    from relpose_cli.export.html import write_html
+    return _write_html(cams, out, scale, images_root, source)
 
-    return write_html(cams, out, scale=scale)
+
+def _write_html(cams: Cameras, out: Path, scale: float | None, images_root: Path | None,
+                source: Path | None) -> Path:
+    """The HTML viewer with each photo's thumbnail and box beside the frusta: photos from
+    --images-root, else from beside cams.json; boxes from cams.json (`box`, `box_source`)."""
+    from relpose_cli.export.html import write_html
+    from relpose_cli.export.json_io import read_image_boxes
+    from relpose_cli.export.plots import load_thumbnails
+
+    if images_root is not None and not images_root.is_dir():
+        raise RelposeError(f"--images-root {images_root} is not a folder")
+    boxes = read_image_boxes(source) if source is not None and source.is_file() else {}
+    root = images_root if images_root is not None else (
+        source.parent if source is not None and source.is_file() else None)
+    thumbs = load_thumbnails(cams, root, max_side=256) if root is not None else {}
+    if len(thumbs) < len(cams):
+        logger.info("photos found for %d of %d cameras in %s (see --images-root)",
+                    len(thumbs), len(cams), root)
+    return write_html(cams, out, scale=scale, thumbnails=thumbs, boxes=boxes)
 
 
 @handle_errors
@@ -102,7 +121,8 @@ def command(
     images_root: Annotated[
         Path | None,
         typer.Option("--images-root", help="nerfstudio: folder of the photos, file_path is made "
-                                           "relative to it; plot: thumbnails from it."),
+                                           "relative to it; plot, html: thumbnails from it "
+                                           "(html default: beside cams.json)."),
     ] = None,
 ) -> None:
     """Export cameras (cams.json) to COLMAP, PLY frusta, nerfstudio, a PNG plot or HTML."""
@@ -122,5 +142,6 @@ def command(
         raise RelposeError(f"--scale must be positive, got {scale}")
     cams = _read(source, kind)
     _check_out(out, to, force)
-    path = _write(cams, to, out, shared_camera, binary, scale, images_root)
+    path = _write(cams, to, out, shared_camera, binary, scale, images_root,
+                  source if kind == "json" else None)
     console.print(f"wrote {to} ({len(cams)} cameras) to {path}", highlight=False)

@@ -48,6 +48,17 @@ def _parse_box(text: str | None, option: str) -> tuple[float, float, float, floa
     return tuple(values)  # type: ignore[return-value]
 
 
+def _boxes(image1: Path, image2: Path, box1: tuple | None, box2: tuple | None,
+           mode: str) -> tuple[tuple | None, tuple | None]:
+    """The two object boxes: --box1/--box2 where given, else automatic (mode auto) or None."""
+    if mode != "auto" or (box1 is not None and box2 is not None):
+        return box1, box2
+    from relpose_cli.data.autobox import auto_boxes
+
+    auto, _ = auto_boxes([image1, image2])
+    return (box1 if box1 is not None else auto[0], box2 if box2 is not None else auto[1])
+
+
 def _crop(path: Path, size: int, box: tuple[float, float, float, float] | None = None):
     """The network crop of one photo: square box × 1.15 around `box`, or the whole image."""
     from relpose_cli.data.images import make_crop, read_image
@@ -85,11 +96,15 @@ def command(
         typer.Option(help="Score these rotations (Q,3,3) R_2_from_1 (.npy); results go to --json."),
     ] = None,
     box1: Annotated[
-        str | None, typer.Option(help="Object box in image 1, x1,y1,x2,y2 pixels (default: whole).")
+        str | None, typer.Option(help="Object box in image 1, x1,y1,x2,y2 pixels (default: --box).")
     ] = None,
     box2: Annotated[
-        str | None, typer.Option(help="Object box in image 2, x1,y1,x2,y2 pixels (default: whole).")
+        str | None, typer.Option(help="Object box in image 2, x1,y1,x2,y2 pixels (default: --box).")
     ] = None,
+    box: Annotated[
+        str, typer.Option("--box", help="Without --box1/--box2: auto = estimate the object box "
+                          "(whole image where implausible); whole = the whole image.")
+    ] = "auto",
     top: Annotated[int, typer.Option(help="Modes to list.")] = 5,
     nms: Annotated[float, typer.Option(help="Non-maximum suppression radius in degrees.")] = 15.0,
     seed: Annotated[int, typer.Option(help="Seed of the random rotations.")] = 0,
@@ -111,8 +126,11 @@ def command(
         raise RelposeError("--samples must be positive")
     gt_R = _load_rotation_file(gt, "--gt")[0] if gt else None
     query = _load_rotation_file(rotations, "--rotations") if rotations else None
+    from relpose_cli.data.autobox import check_mode
+
+    box = check_mode(box)
     model = load_model(weights)
-    boxes = (_parse_box(box1, "--box1"), _parse_box(box2, "--box2"))
+    boxes = _boxes(image1, image2, _parse_box(box1, "--box1"), _parse_box(box2, "--box2"), box)
     crops = [_crop(image1, model.image_size, boxes[0]), _crop(image2, model.image_size, boxes[1])]
     from relpose_cli.data.images import to_tensor
 

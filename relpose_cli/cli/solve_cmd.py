@@ -165,6 +165,15 @@ def command(
     ] = None,
     bboxes: Annotated[Path | None, typer.Option(help="bboxes.json with object boxes.")] = None,
     masks: Annotated[Path | None, typer.Option(help="Folder of <stem>.png object masks.")] = None,
+    box: Annotated[
+        str, typer.Option("--box", help="Without boxes or masks: auto = estimate one object box "
+                          "per photo (whole image where implausible); whole = the whole image.")
+    ] = "auto",
+    save_boxes: Annotated[
+        Path | None,
+        typer.Option("--save-boxes", help="Also write the boxes used as a bboxes.json mapping "
+                     "(to inspect, correct and pass back with --bboxes)."),
+    ] = None,
     colmap: Annotated[
         Path | None, typer.Option(help="Also write a COLMAP text model into this folder.")
     ] = None,
@@ -193,7 +202,8 @@ def command(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
     """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""
-    from relpose_cli.data.folder import load_crops, load_photo_set
+    from relpose_cli.data.autobox import check_mode
+    from relpose_cli.data.folder import image_boxes, load_crops, load_photo_set, write_bboxes
     from relpose_cli.data.images import to_tensor
     from relpose_cli.export.json_io import read_cameras, write_cameras
     from relpose_cli.geometry.cameras import Cameras
@@ -204,13 +214,15 @@ def command(
               geometry_weight)
     if register is not None and geometry == "only":
         raise RelposeError("--geometry only cannot be combined with --register")
+    box = check_mode(box)
     _check_parent(out, "output")
+    _check_parent(save_boxes, "box file")
     _check_parent(ply, "PLY file")
     _check_parent(colmap, "COLMAP folder")
     if colmap is not None and colmap.exists() and not colmap.is_dir():
         raise RelposeError(f"--colmap {colmap} exists and is not a folder")
     old = read_cameras(register) if register is not None else None
-    photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks)
+    photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks, box=box)
     # --geometry only needs no network: the crops only give the boxes (and N) then
     model = load_model(weights) if geometry != "only" else None
     crops = load_crops(photo_set, model.image_size if model is not None else GEOMETRY_CROP)
@@ -258,7 +270,9 @@ def command(
                 j = pos[n]
                 cams.R[k], cams.t[k], cams.focal[k] = old.R[j], old.t[j], old.focal[j]
                 cams.confidence[k] = old.confidence[j]
-    write_cameras(cams, out)
+    write_cameras(cams, out, boxes=image_boxes(photo_set))
+    if save_boxes is not None:
+        write_bboxes(photo_set, save_boxes)
     if colmap is not None:
         from relpose_cli.export.colmap import write_colmap
 

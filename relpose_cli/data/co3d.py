@@ -118,13 +118,15 @@ class SequenceDataset(Protocol):
 def frame_image_and_box(seq: Sequence, index: int) -> tuple[np.ndarray, tuple | None]:
     """Read frame `index` of a file-backed sequence -> (image (H, W, 3) uint8, object box or None).
 
-    Box priority: seq.boxes, then the mask (pixels > 0.4); None means the whole image.
+    Box priority: seq.boxes (a row of NaN: the whole image), then the mask (pixels > 0.4); None
+    means the whole image.
     """
     path = seq.image_paths[index]
     image = read_image(path)
     box = None
     if seq.boxes is not None:
-        box = tuple(float(v) for v in seq.boxes[index])
+        row = np.asarray(seq.boxes[index], dtype=np.float64)
+        box = tuple(float(v) for v in row) if np.all(np.isfinite(row)) else None
     elif seq.mask_paths is not None and seq.mask_paths[index] is not None:
         mpath = Path(seq.mask_paths[index])  # type: ignore[arg-type]
         if mpath.is_file():

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from relpose_cli.data.autobox import auto_boxes
+from relpose_cli.data.autobox import check_mode as check_box_mode
 from relpose_cli.data.images import (
     Box,
     Crop,
@@ -59,7 +61,8 @@ class GtCamera:
 class PhotoSet:
     """The photos of one object. boxes[i]: object box in displayed pixels, or None (whole image).
 
-    sizes[i] = (width, height) of the displayed photo; orientations[i] = its EXIF orientation.
+    sizes[i] = (width, height) of the displayed photo; orientations[i] = its EXIF orientation;
+    box_sources[i] = where boxes[i] came from: "bboxes", "masks", "auto" or "whole".
     """
 
     root: Path
@@ -69,6 +72,7 @@ class PhotoSet:
     gt: dict[str, GtCamera] | None = None
     sizes: list[tuple[int, int]] = field(default_factory=list)
     orientations: list[int] = field(default_factory=list)
+    box_sources: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -243,12 +247,15 @@ def load_photo_set(
     masks: str | Path | None = None,
     min_images: int = 2,
     auto: bool = True,
+    box: str = "whole",
 ) -> PhotoSet:
     """Find the photos in `path` (or `path/images/`), sorted by file name, with their boxes.
 
     bboxes: a bboxes.json (mapping name -> [x1, y1, x2, y2], or a list in sorted-name order);
     masks: a folder of <stem>.png masks. With neither and `auto`, DIR/bboxes.json, then DIR/masks/,
     is used when present. GT cameras come from DIR/cameras_gt.json when present.
+    box: what to do when there are still no boxes: "whole" (the whole image) or "auto" (an
+    estimated box per photo, `relpose_cli.data.autobox`; the whole image where it is implausible).
     Raises RelposeError for a missing/empty folder, too few or duplicate images, bad boxes.
     """
     root = Path(path)
@@ -274,21 +281,30 @@ def load_photo_set(
             bboxes = root / BBOX_FILE
         elif (root / MASK_DIR).is_dir():
             masks = root / MASK_DIR
-    boxes: list[Box] | None = None
+    box = check_box_mode(box)
+    boxes: list[Box | None] | None = None
+    sources = ["whole"] * len(paths)
     if bboxes is not None:
         bpath = Path(bboxes)
         raw = _read_bboxes(bpath, names)
         boxes = [_orient_given_box(b, n, w, h, o)
                  for b, n, (w, h), o in zip(raw, names, sizes, orients, strict=True)]
         logger.info("boxes from %s", bpath)
+        sources = ["bboxes"] * len(paths)
     elif masks is not None:
         boxes = _mask_boxes(Path(masks), names, sizes, orients)
         logger.info("boxes from masks in %s", masks)
+        sources = ["masks"] * len(paths)
+    elif box == "auto":
+        boxes, sources = auto_boxes(paths)
+        boxes = [None if b is None else check_box(b, w, h, n)
+                 for b, (w, h), n in zip(boxes, sizes, names, strict=True)]
+        logger.info("automatic boxes for %d of %d photos", sources.count("auto"), len(paths))
 
     gt_path = root / GT_FILE
     gt = read_gt(gt_path, names) if gt_path.is_file() else None
     return PhotoSet(root=root, paths=paths, names=names, boxes=boxes, gt=gt, sizes=sizes,
-                    orientations=orients)
+                    orientations=orients, box_sources=sources)
 
 
 def load_crops(photo_set: PhotoSet, size: int, scale: float = 1.15) -> list[Crop]:
@@ -307,3 +323,38 @@ def thumbnail(path: str | Path, max_side: int = 128) -> np.ndarray:
     img = Image.fromarray(read_image(path))
     img.thumbnail((max_side, max_side))
     return np.asarray(img)
+
+
+def image_boxes(photo_set: PhotoSet) -> list[tuple[list[float], str]]:
+    """Per photo (box [x1, y1, x2, y2] in displayed pixels, source) for cams.json; the whole
+    image is [0, 0, W, H]."""
+    out = []
+    for k, (w, h) in enumerate(photo_set.sizes):
+        box = photo_set.boxes[k] if photo_set.boxes is not None else None
+        source = photo_set.box_sources[k] if photo_set.box_sources else "whole"
+        out.append(([0.0, 0.0, float(w), float(h)] if box is None else [float(v) for v in box],
+                     source))
+    return out
+
+
+_INVERSE_ORIENTATION = {1: 1, 2: 2, 3: 3, 4: 4, 5: 5, 6: 8, 7: 7, 8: 6}
+
+
+def write_bboxes(photo_set: PhotoSet, path: str | Path) -> Path:
+    """Write the set's boxes as a bboxes.json mapping {name: [x1, y1, x2, y2]} (atomically), so a
+    user can inspect and correct them and `load_photo_set` reads them back.
+
+    Boxes of EXIF-rotated photos are written in stored-pixel coordinates, the frame in which
+    `load_photo_set` reads a box that fits the stored photo.
+    """
+    from relpose_cli.io import write_text_atomic
+
+    doc = {}
+    for (box, _), name, (w, h), o in zip(image_boxes(photo_set), photo_set.names,
+                                         photo_set.sizes, photo_set.orientations or
+                                         [1] * len(photo_set), strict=True):
+        if o != 1:
+            box = list(orient_box(box, _INVERSE_ORIENTATION[o], w, h))
+        doc[name] = [round(float(v), 2) for v in box]
+    lines = [f" {json.dumps(name)}: {json.dumps(box)}" for name, box in doc.items()]
+    return write_text_atomic(path, "{\n" + ",\n".join(lines) + "\n}\n")

@@ -10,8 +10,8 @@ Conventions
   resized to the network size with Pillow's antialiased BICUBIC filter. Parts of the square outside
   the photo are filled with **black**, like the reference implementation (PIL crop semantics).
 - Without a box or mask the **whole image** is used: a square of side `max(W, H)` centred on the
-  photo (no extra enlargement), i.e. the photo letter-boxed in black. `object_box_heuristic`
-  offers an optional border-contrast box, but the whole image is the robust default.
+  photo (no extra enlargement), i.e. the photo letter-boxed in black. Automatic boxes for photo
+  sets without boxes or masks are estimated in `relpose_cli.data.autobox`.
 """
 
 from __future__ import annotations
@@ -235,37 +235,6 @@ def whole_image_box(width: int, height: int) -> Box:
     """Square of side max(W, H) centred on the photo (the fallback without box or mask)."""
     half = max(width, height) / 2
     return (width / 2 - half, height / 2 - half, width / 2 + half, height / 2 + half)
-
-
-def object_box_heuristic(image: np.ndarray, min_frac: float = 0.02) -> Box | None:
-    """Optional guess at the object's box: pixels whose colour differs from the photo border.
-
-    Takes the median border colour, marks pixels whose colour distance exceeds a threshold
-    (Otsu on the distance histogram), and returns the 2nd-98th percentile extent of those
-    pixels. Returns None when the result is implausible (too small, or near the whole photo),
-    so callers fall back to the whole image. Cheap (works on a <= 256 px thumbnail).
-    Not used by default: on the shared CO3D / RayDiffusion photos its IoU with the mask boxes
-    ranged 0-0.9 (often < 0.5), since real backgrounds are rarely uniform.
-    """
-    h, w = image.shape[:2]
-    step = max(1, int(math.ceil(max(h, w) / 256)))
-    small = image[::step, ::step].astype(np.float64)
-    border = np.concatenate([small[0], small[-1], small[:, 0], small[:, -1]], axis=0)
-    dist = np.linalg.norm(small - np.median(border, axis=0), axis=-1)
-    hist, edges = np.histogram(dist, bins=64)
-    p = hist / max(hist.sum(), 1)
-    omega, mu = np.cumsum(p), np.cumsum(p * edges[:-1])
-    between = (mu[-1] * omega - mu) ** 2 / np.maximum(omega * (1 - omega), 1e-12)
-    thr = edges[int(np.argmax(between))]
-    ys, xs = np.nonzero(dist > thr)
-    if xs.size < min_frac * dist.size:
-        return None
-    x1, x2 = np.percentile(xs, [2, 98]) * step
-    y1, y2 = np.percentile(ys, [2, 98]) * step
-    box = (float(x1), float(y1), float(min(x2 + step, w)), float(min(y2 + step, h)))
-    if (box[2] - box[0]) * (box[3] - box[1]) > 0.9 * w * h or box[2] - box[0] < 4:
-        return None
-    return box
 
 
 # ---------------------------------------------------------------------------------------------

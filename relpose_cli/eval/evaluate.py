@@ -501,12 +501,13 @@ class FolderDataset:
     """Photo sets with `cameras_gt.json` (DESIGN.md): DIR itself, or every sub-folder that has one.
 
     Each photo set is one sequence; its category is the folder name (group 'other' unless it is a
-    CO3D category name). Boxes come from bboxes.json / masks/ like `relpose solve`.
+    CO3D category name). Boxes come from bboxes.json / masks/ like `relpose solve`; without
+    either, `box` = "auto" estimates them (rows of NaN in seq.boxes: the whole image) or "whole".
     """
 
     name = "folder"
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, box: str = "whole") -> None:
         from relpose_cli.data.folder import GT_FILE, load_photo_set
 
         root = Path(root)
@@ -519,7 +520,7 @@ class FolderDataset:
             raise RelposeError(f"no {GT_FILE} in {root} or its sub-folders")
         self._seqs: list[Sequence] = []
         for d in dirs:
-            ps = load_photo_set(d)
+            ps = load_photo_set(d, box=box)
             gt = ps.gt or {}
             keep = [k for k, n in enumerate(ps.names) if n in gt]
             if len(keep) < 2:
@@ -534,7 +535,8 @@ class FolderDataset:
                     t=np.stack([c.t for c in cams]),
                     K=np.stack([c.K for c in cams]),
                     sizes=np.array([ps.sizes[k] for k in keep], dtype=np.int64),
-                    boxes=None if ps.boxes is None else np.array([ps.boxes[k] for k in keep]),
+                    boxes=None if ps.boxes is None else np.array(
+                        [ps.boxes[k] or (np.nan,) * 4 for k in keep], dtype=np.float64),
                 )
             )
 

@@ -6,8 +6,10 @@
   "model": {"name": ..., "sha256": ...} | null,
   "solver": {"method": ..., "iterations": ..., "samples": ..., "seed": ...} | null,
   "images": [{"name", "width", "height", "R_cam_from_world" (3x3), "t" (3), "focal",
-              "confidence"}, ...]
+              "confidence", optional "box" [x1, y1, x2, y2] and "box_source"}, ...]
 }
+"box": the object box the network's crop was cut around, in displayed-photo pixels; "box_source"
+says where it came from: "bboxes" | "masks" | "auto" (estimated) | "whole" (the whole image).
 Other meta entries are kept under "meta". Other tools read these keys: keep them stable.
 """
 
@@ -50,8 +52,13 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-def cameras_to_dict(cams: Cameras) -> dict[str, Any]:
-    """The cams.json document as a dict."""
+ImageBox = tuple[list[float], str]  # ([x1, y1, x2, y2] in displayed pixels, source)
+
+
+def cameras_to_dict(cams: Cameras, boxes: list[ImageBox] | None = None) -> dict[str, Any]:
+    """The cams.json document as a dict; `boxes` (one per camera) adds "box" / "box_source"."""
+    if boxes is not None and len(boxes) != len(cams):
+        raise RelposeError(f"need one box per camera: {len(cams)} cameras, {len(boxes)} boxes")
     images = []
     for i, name in enumerate(cams.names):
         images.append({
@@ -63,6 +70,9 @@ def cameras_to_dict(cams: Cameras) -> dict[str, Any]:
             "focal": float(cams.focal[i]),
             "confidence": float(cams.confidence[i]),
         })
+        if boxes is not None:
+            images[-1]["box"] = [round(float(v), 2) for v in boxes[i][0]]
+            images[-1]["box_source"] = str(boxes[i][1])
     meta = dict(cams.meta)
     doc: dict[str, Any] = {
         "format": FORMAT,
@@ -76,9 +86,9 @@ def cameras_to_dict(cams: Cameras) -> dict[str, Any]:
     return doc
 
 
-def write_cameras(cams: Cameras, path: str | Path) -> Path:
-    """Write cams.json atomically; returns the path."""
-    text = json.dumps(cameras_to_dict(cams), indent=2, allow_nan=False)
+def write_cameras(cams: Cameras, path: str | Path, boxes: list[ImageBox] | None = None) -> Path:
+    """Write cams.json atomically (with each image's box and its source, if given)."""
+    text = json.dumps(cameras_to_dict(cams, boxes), indent=2, allow_nan=False)
     return write_text_atomic(path, text + "\n")
 
 
@@ -169,3 +179,27 @@ def read_cameras(path: str | Path) -> Cameras:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise RelposeError(f"{path} is not valid JSON: {e}") from None
     return cameras_from_dict(doc, source=path.name)
+
+
+def read_image_boxes(path: str | Path) -> dict[str, ImageBox]:
+    """The optional per-image "box" / "box_source" of a cams.json: {name: (box, source)}.
+
+    Images without a valid box are left out (older files have none). Read after `read_cameras`,
+    which validates the rest of the file.
+    """
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return {}
+    images = doc.get("images") if isinstance(doc, dict) else None
+    out: dict[str, ImageBox] = {}
+    for im in images if isinstance(images, list) else []:
+        if not isinstance(im, dict) or not isinstance(im.get("name"), str):
+            continue
+        box = im.get("box")
+        ok = (isinstance(box, list) and len(box) == 4
+              and all(isinstance(v, int | float) and not isinstance(v, bool)
+                      and math.isfinite(v) for v in box))
+        if ok and box[2] > box[0] and box[3] > box[1]:
+            out[im["name"]] = ([float(v) for v in box], str(im.get("box_source", "")))
+    return out
