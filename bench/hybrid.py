@@ -41,9 +41,10 @@ def turntable(obj, n_views: int, rng: np.random.Generator, frame: int, realism: 
     Cameras orbit the object's +Z axis at one elevation (U(5°, 40°)) with evenly spaced azimuths
     (random start) and mild roll, like a photo walk around an object on a table.
     """
-    from relpose_cli.data.procedural import random_color
-    from relpose_cli.data.render import Lights
-    from relpose_cli.data.synthetic import (
+    from relpose_cli.synthetic.objects import load_object
+    from relpose_cli.synthetic.procedural import random_color
+    from relpose_cli.synthetic.render import Lights
+    from relpose_cli.synthetic.sequences import (
         Degrade,
         _roll,
         background,
@@ -54,7 +55,7 @@ def turntable(obj, n_views: int, rng: np.random.Generator, frame: int, realism: 
         render_frame,
     )
 
-    ro = obj.load()
+    ro = load_object(obj)
     lights = Lights.random(rng)
     style = ["plain", "gradient", "noise"][int(rng.integers(3))]
     base = random_color(rng, (0.0, 0.5)) * 255
@@ -83,7 +84,7 @@ def turntable(obj, n_views: int, rng: np.random.Generator, frame: int, realism: 
 
 def crops_for_model(frames, boxes, size: int) -> torch.Tensor:
     from relpose_cli.data.images import to_tensor
-    from relpose_cli.data.synthetic import crop_resize
+    from relpose_cli.synthetic.sequences import crop_resize
 
     return to_tensor([crop_resize(f, b, size) for f, b in zip(frames, boxes, strict=True)])
 
@@ -135,7 +136,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
 
-    from relpose_cli.data.synthetic import list_objects
+    from relpose_cli.synthetic.objects import list_objects
 
     model = None
     if args.model != "none":

@@ -22,7 +22,7 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hybrid import turntable  # noqa: E402  (the benchmark's own turntable renderer)
 
-from relpose_cli.data.synthetic import list_objects  # noqa: E402
+from relpose_cli.synthetic.objects import list_objects  # noqa: E402
 
 
 def main() -> None:

@@ -117,10 +117,11 @@ def run(model, images, R_gt, args, seed):
 
 def rendered_set(n: int, trial: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     """n turntable-band views of held-out test object number `trial` (our renderer)."""
-    from relpose_cli.data import synthetic
     from relpose_cli.data.images import to_tensor
+    from relpose_cli.synthetic import sequences as synthetic
+    from relpose_cli.synthetic.objects import list_objects
 
-    objects = synthetic.list_objects()["test"]
+    objects = list_objects()["test"]
     rng = np.random.default_rng(7919 * trial + n)
     spec = objects[int(rng.integers(len(objects)))]
     imgs, R = synthetic.render_views(spec, n, rng, image_size=size, mode="band")[:2]

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from relpose_cli.data.correspondences import backproject, correspondences, sample_depth
-from relpose_cli.data.render import Camera, Lights, Part, RenderObject, get_renderer
+from relpose_cli.synthetic.correspondences import backproject, correspondences, sample_depth
+from relpose_cli.synthetic.render import Camera, Lights, Part, RenderObject, get_renderer
 
 SIZE, F, DIST = 128, 150.0, 3.0
 
@@ -88,7 +88,7 @@ def test_sphere_correspondences_reproject_and_visibility_is_exact(baseline):
 
 
 def test_self_occlusion_on_a_procedural_object():
-    from relpose_cli.data.procedural import build
+    from relpose_cli.synthetic.procedural import build
 
     obj = build("mug", 3)
     cam_i, cam_j = _look_at(0.0), _look_at(100.0)

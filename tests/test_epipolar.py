@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from relpose_cli.data.correspondences import backproject
-from relpose_cli.data.render import Camera, Lights, get_renderer
 from relpose_cli.geometry.rotations import axis_angle_to_matrix, rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.epipolar import epipolar_energy, object_distance, segment_points
+from relpose_cli.synthetic.correspondences import backproject
+from relpose_cli.synthetic.render import Camera, Lights, get_renderer
 
 SIZE, CELLS, FOCAL = 160, 20, 2.5  # crop px, descriptor cells per side, normalised focal
 
@@ -46,7 +46,7 @@ def _ideal_descriptors(obj, cam: Camera, anchors: np.ndarray) -> torch.Tensor:
 # rest slide along long segments. That is a finding about the term, recorded in its module.
 @pytest.mark.parametrize("baseline", [30.0, 150.0])
 def test_energy_peaks_at_the_true_rotation(baseline):
-    from relpose_cli.data.procedural import build
+    from relpose_cli.synthetic.procedural import build
 
     obj = build("mug", 1)
     rng = np.random.default_rng(0)

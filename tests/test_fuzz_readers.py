@@ -123,8 +123,8 @@ def _photo_folder_with(file: str, doc: Any) -> Iterator[Path]:
         yield root
 
 
-def _load_everything(root: Path):
-    ps = load_photo_set(root)
+def _load_everything(root: Path, box: str = "whole"):
+    ps = load_photo_set(root, box=box)
     load_crops(ps, 16)
     return ps
 
@@ -295,14 +295,14 @@ def broken_file(draw) -> tuple[bytes, str]:
 
 
 @FUZZ
-@given(file=broken_file())
-def test_image_files(file):
+@given(file=broken_file(), box=st.sampled_from(["whole", "auto"]))
+def test_image_files(file, box):
     data, suffix = file
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         _photo_folder(root)
         (root / "images" / f"d{suffix}").write_bytes(data)
-        works_or_one_line(_load_everything, root)
+        works_or_one_line(_load_everything, root, box)
 
 
 # -------------------------------------------------------------------------------------------

@@ -280,7 +280,8 @@ def test_load_models_skips_the_network_for_geometry_only(monkeypatch):
 
 
 def test_synthetic_views_carry_their_crop_intrinsics():
-    from relpose_cli.data.synthetic import crop_resize, list_objects, render_views
+    from relpose_cli.synthetic.objects import list_objects
+    from relpose_cli.synthetic.sequences import crop_resize, render_views
 
     spec = list_objects()["test"][0]
     rng = np.random.default_rng(0)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from relpose_cli.data.render import Camera, Lights, Part, RenderObject, get_renderer
-from relpose_cli.data.synthetic import look_at_np
+from relpose_cli.synthetic.render import Camera, Lights, Part, RenderObject, get_renderer
+from relpose_cli.synthetic.sequences import look_at_np
 
 
 def _cube(centre, size, colour) -> Part:

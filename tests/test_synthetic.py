@@ -7,17 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from relpose_cli.data import procedural
-from relpose_cli.data.procedural import CATEGORIES, build, procedural_spec
-from relpose_cli.data.render import Lights
-from relpose_cli.data.synthetic import (
+from relpose_cli.synthetic import procedural
+from relpose_cli.synthetic.objects import list_objects
+from relpose_cli.synthetic.procedural import CATEGORIES, build, procedural_spec
+from relpose_cli.synthetic.render import Lights
+from relpose_cli.synthetic.sequences import (
     ShardDataset,
     build_cache,
     crop_resize,
     frame_camera,
     iter_cache,
     jitter_box,
-    list_objects,
     look_at_np,
     mask_box,
     render_frame,
@@ -157,7 +157,7 @@ def test_frame_camera_fill() -> None:
 
 
 def test_shared_mesh_loads_normalised(tmp_path, monkeypatch) -> None:
-    from relpose_cli.data import meshes
+    from relpose_cli.synthetic import meshes
 
     specs = [s for s in meshes.list_mesh_specs() if s.source == "trimesh_samples"]
     if not specs:

@@ -604,7 +604,7 @@ def _round_robin(specs: list[Any], count: int) -> list[Any]:
 def crop_intrinsics(K: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
     """K (3, 3) of a (size, size) crop of the square `box` of a frame with intrinsics K.
 
-    The box is rounded outward to whole pixels as `relpose_cli.data.synthetic.crop_resize`
+    The box is rounded outward to whole pixels as `relpose_cli.synthetic.sequences.crop_resize`
     does (origin floor(x1), floor(y1); side ceil of the larger extent), then scaled to `size`.
     """
     x1, y1 = math.floor(box[0]), math.floor(box[1])
@@ -623,17 +623,16 @@ def synthetic_dataset(
 ) -> InMemoryDataset:
     """Held-out rendered objects with exact cameras, generated reproducibly.
 
-    Objects come from relpose_cli.data.synthetic.list_objects(): `n_objects` held-out instances
+    Objects come from relpose_cli.synthetic.objects.list_objects(): `n_objects` held-out instances
     of training categories (group "seen") and `n_objects` objects of held-out categories (group
     "unseen"), taken round-robin over categories; `categories` filters by category name. Each
     object gets `n_views` turntable-band views rendered with a generator seeded from `seed` and
     the object's name, so every run (and shard) sees the same images.
     """
-    try:
-        from relpose_cli.data import synthetic
-    except ImportError:
-        raise RelposeError("the synthetic dataset needs relpose_cli.data.synthetic") from None
-    splits = synthetic.list_objects()
+    from relpose_cli.synthetic import sequences as synthetic
+    from relpose_cli.synthetic.objects import list_objects
+
+    splits = list_objects()
     chosen: list[tuple[str, Any]] = []
     for key, group in (("test", "seen"), ("test_categories", "unseen")):
         specs = [sp for sp in splits[key] if not categories or sp.category in categories]

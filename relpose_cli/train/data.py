@@ -67,7 +67,8 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> S
     shards = sorted(folder.glob("*.npz"))
     if not shards:
         raise RelposeError(
-            f"no .npz shards in {folder} (render some with python -m relpose_cli.data.synthetic)"
+            f"no .npz shards in {folder} "
+            "(render some with python -m relpose_cli.synthetic.sequences)"
         )
     images, rots, seqs, cats, syms = [], [], [], [], []
     n = 0

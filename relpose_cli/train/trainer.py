@@ -51,7 +51,7 @@ class TrainConfig:
     seed: int = 0
 
 
-# Object up axis in world coordinates: our renders turn every object z-up (data/meshes.py).
+# Object up axis in world coordinates: our renders turn every object z-up (synthetic/meshes.py).
 UP = torch.tensor([0.0, 0.0, 1.0])
 
 

@@ -22,15 +22,15 @@ import trimesh
 import trimesh.creation as tc
 from PIL import Image, ImageDraw, ImageFont
 
-from relpose_cli.data.render import (
+from relpose_cli.synthetic.render import (
     MODE_CYLINDRICAL,
     MODE_SOLID,
     MODE_SPHERICAL,
     MODE_TRIPLANAR,
-    ObjectSpec,
     Part,
     RenderObject,
 )
+from relpose_cli.synthetic.spec import ObjectSpec
 
 TEX = 128  # procedural texture size (pixels)
 

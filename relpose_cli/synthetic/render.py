@@ -372,31 +372,3 @@ def render(obj: RenderObject, cam: Camera, lights: Lights | None = None):
     if lights is None:
         lights = Lights(-np.asarray(cam.R)[2:3] + 0.0, np.ones((1, 3)), np.full(3, 0.3))
     return get_renderer().render(obj, cam, lights)
-
-
-@dataclass(frozen=True)
-class ObjectSpec:
-    """What to render: a procedural object (category + seed) or a mesh file, plus split metadata.
-
-    `symmetry` describes the object's rotational symmetry about its +Z (up) axis: "none", "2",
-    "4" (N-fold), "inf" (continuous about Z) or "sphere" (every rotation). `source` is
-    "procedural" or the mesh collection name; `path` is the mesh file for meshes.
-    """
-
-    name: str
-    category: str
-    symmetry: str = "none"
-    source: str = "procedural"
-    seed: int = 0
-    path: str = ""
-    up: str = "z"
-
-    def load(self) -> RenderObject:
-        """Build or load the object (cached per process)."""
-        if self.source == "procedural":
-            from relpose_cli.data.procedural import build
-
-            return build(self.category, self.seed)
-        from relpose_cli.data.meshes import load_mesh
-
-        return load_mesh(self)

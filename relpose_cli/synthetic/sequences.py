@@ -10,7 +10,7 @@ change them.
 `list_objects` splits objects reproducibly (rule in its docstring); `build_cache` writes
 `.npz` shards so training never re-renders; `ShardDataset` / `iter_cache` read them back.
 
-CLI: `python -m relpose_cli.data.synthetic --out cache/train --split train --sequences 2000`.
+CLI: `python -m relpose_cli.synthetic.sequences --out cache/train --split train --sequences 2000`.
 """
 
 from __future__ import annotations
@@ -28,9 +28,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from relpose_cli.data.render import Camera, Lights, ObjectSpec, RenderObject, get_renderer
 from relpose_cli.errors import RelposeError
 from relpose_cli.log import logger
+from relpose_cli.synthetic.meshes import cache_dir
+from relpose_cli.synthetic.objects import list_objects, load_object
+from relpose_cli.synthetic.procedural import procedural_spec, random_color
+from relpose_cli.synthetic.render import Camera, Lights, Part, RenderObject, get_renderer
+from relpose_cli.synthetic.spec import ObjectSpec
 
 PHOTO_DIRS = ("/usr/share/backgrounds", "/usr/share/wallpapers")
 FRAME_FACTOR = 2.0  # full render frame side = FRAME_FACTOR * image_size (downsampling = AA)
@@ -135,7 +139,6 @@ def _photo_paths() -> tuple[str, ...]:
 @functools.lru_cache(maxsize=64)
 def _photo(path: str) -> np.ndarray | None:
     """A background photo (H, W, 3) RGB, at most 640 px; downscaled copies are kept on disk."""
-    from relpose_cli.data.meshes import cache_dir
 
     small = cache_dir().parent / "backgrounds" / (
         Path(path).stem + f"_{abs(hash_str(path)) % 10**8}.jpg")
@@ -163,7 +166,6 @@ def hash_str(s: str) -> int:
 
 
 def _gradient(rng: np.random.Generator, size: int) -> np.ndarray:
-    from relpose_cli.data.procedural import random_color
 
     a, b = random_color(rng, (0.0, 0.5)), random_color(rng, (0.0, 0.5))
     ang = rng.uniform(0, 2 * math.pi)
@@ -173,7 +175,6 @@ def _gradient(rng: np.random.Generator, size: int) -> np.ndarray:
 
 
 def _noise_bg(rng: np.random.Generator, size: int) -> np.ndarray:
-    from relpose_cli.data.procedural import random_color
 
     k = int(rng.integers(2, 10))
     small = rng.random((k, k, 3)).astype(np.float32)
@@ -239,7 +240,6 @@ class Backdrop:
             tile = cv2.resize(tile.astype(np.float32), (w // 2, h))
             img = np.concatenate([tile, tile[:, ::-1]], 1)
         if img is None and style == "gradient":
-            from relpose_cli.data.procedural import random_color
 
             top, bottom = random_color(rng, (0.0, 0.5)), random_color(rng, (0.0, 0.5))
             y = np.linspace(0, 1, h, dtype=np.float32)[:, None, None]
@@ -247,7 +247,6 @@ class Backdrop:
             img = np.broadcast_to((top * (1 - s) + bottom * s) * 255, (h, w, 3))
             img = img * (1 + 0.08 * np.sin(np.linspace(0, 4 * np.pi, w))[None, :, None])
         if img is None:  # plain
-            from relpose_cli.data.procedural import random_color
 
             col = random_color(rng, (0.0, 0.5)) * 255
             img = np.broadcast_to(col, (h, w, 3)) * (1 + rng.normal(0, 0.01, (h, 1, 1)))
@@ -268,7 +267,6 @@ class Backdrop:
 
 def shadow_object(obj: RenderObject, light: np.ndarray) -> RenderObject | None:
     """The object's vertices squashed onto the ground plane (its lowest z) along `light`."""
-    from relpose_cli.data.render import Part
 
     if light[2] < 0.35:
         return None
@@ -392,7 +390,7 @@ def render_views(
     square crop boxes (V, 4) in full-frame pixels and the full-frame cameras.
     `realism` scales the degradations (0 = clean renders).
     """
-    ro = obj.load() if isinstance(obj, ObjectSpec) else obj
+    ro = load_object(obj) if isinstance(obj, ObjectSpec) else obj
     frame = int(round(image_size * FRAME_FACTOR))
     Rs = sample_rotations(rng, n_views, mode)
     lights = Lights.random(rng)
@@ -430,74 +428,6 @@ def render_views(
 # ----------------------------------------------------------------------------- splits
 
 
-HELD_OUT_PROCEDURAL = 3
-HELD_OUT_MESH = 2
-
-
-def list_objects(
-    seed: int = 0, n_train: int = 300, n_val: int = 8, n_test: int = 16,
-    shared: str | Path | None = None,
-) -> dict[str, list[ObjectSpec]]:
-    """Object splits: keys "train", "val", "test", "test_categories" (see `_list_objects`)."""
-    key = None if shared is None else str(shared)
-    cached = _list_objects(seed, n_train, n_val, n_test, key)
-    return {k: list(v) for k, v in cached.items()}
-
-
-@functools.lru_cache(maxsize=8)
-def _list_objects(
-    seed: int, n_train: int, n_val: int, n_test: int, shared: str | None
-) -> dict[str, tuple[ObjectSpec, ...]]:
-    """Object splits: keys "train", "val", "test", "test_categories".
-
-    Rule (reproducible from `seed`): with rng = default_rng(seed),
-    - 3 procedural categories (never ball, can, box or mug, which carry the symmetry cases) and
-      2 mesh categories with at least 3 objects are held out entirely -> "test_categories";
-    - every other procedural category gets instance seeds 0..n_train-1 (train),
-      100000.. (val, n_val) and 200000.. (test, n_test): disjoint instances of the same category;
-      held-out categories contribute n_test instances each to "test_categories";
-    - the objects of every other mesh category are shuffled; 10 % go to val and 10 % to test
-      (at least one each when the category has ≥ 5 objects), the rest to train.
-    """
-    from relpose_cli.data.meshes import list_mesh_specs
-    from relpose_cli.data.procedural import CATEGORIES, procedural_spec
-
-    rng = np.random.default_rng(seed)
-    protected = {"ball", "can", "box", "mug"}
-    proc = sorted(CATEGORIES)
-    eligible = [c for c in proc if c not in protected]
-    held_proc = set(rng.choice(eligible, HELD_OUT_PROCEDURAL, replace=False).tolist())
-    out: dict[str, list[ObjectSpec]] = {"train": [], "val": [], "test": [], "test_categories": []}
-    for c in proc:
-        if c in held_proc:
-            out["test_categories"] += [procedural_spec(c, s) for s in range(n_test)]
-            continue
-        out["train"] += [procedural_spec(c, s) for s in range(n_train)]
-        out["val"] += [procedural_spec(c, 100000 + s) for s in range(n_val)]
-        out["test"] += [procedural_spec(c, 200000 + s) for s in range(n_test)]
-    meshes = list_mesh_specs(shared)
-    by_cat: dict[str, list[ObjectSpec]] = {}
-    for m in meshes:
-        by_cat.setdefault(m.category, []).append(m)
-    cats = sorted(by_cat)
-    big = [c for c in cats if len(by_cat[c]) >= 3]
-    held_mesh = set(rng.choice(big, min(HELD_OUT_MESH, len(big)), replace=False).tolist()) \
-        if big else set()
-    for c in cats:
-        objs = sorted(by_cat[c], key=lambda s: s.name)
-        if c in held_mesh:
-            out["test_categories"] += objs
-            continue
-        order = rng.permutation(len(objs))
-        objs = [objs[i] for i in order]
-        n = len(objs)
-        k = max(1, round(0.1 * n)) if n >= 5 else 0
-        out["val"] += objs[:k]
-        out["test"] += objs[k:2 * k]
-        out["train"] += objs[2 * k:]
-    return {k: tuple(v) for k, v in out.items()}
-
-
 # ----------------------------------------------------------------------------- cache
 
 
@@ -519,7 +449,6 @@ def render_shard(
     on_sequence=None,
 ) -> Path:
     """Render shard `k` (n sequences) from an rng seeded by (seed, split, k) and write it."""
-    from relpose_cli.data.procedural import procedural_spec
     from relpose_cli.io import atomic_path
 
     rng = np.random.default_rng([seed, _split_code(split), k])
@@ -684,7 +613,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Shell entry: render a cache of training sequences."""
     import logging
 
-    ap = argparse.ArgumentParser(prog="python -m relpose_cli.data.synthetic",
+    ap = argparse.ArgumentParser(prog="python -m relpose_cli.synthetic.sequences",
                                  description="Render multi-view training sequences into shards.")
     ap.add_argument("--out", required=True, help="output folder for shard_*.npz")
     ap.add_argument("--split", default="train", help="train | val | test | test_categories")

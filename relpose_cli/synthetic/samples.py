@@ -4,7 +4,7 @@ Each set is `sample_images/<name>/images/view_XX.jpg` (full, uncropped frames: t
 off-centre on a procedural background), `cameras_gt.json` (DESIGN.md format, OpenCV
 world-to-camera, world origin = object centre) and `bboxes.json` (file name -> [x1, y1, x2, y2],
 the tight box of the rendered object mask, pixel edges). Run:
-`python -m relpose_cli.data.make_samples [--out sample_images]`.
+`python -m relpose_cli.synthetic.samples [--out sample_images]`.
 """
 
 from __future__ import annotations
@@ -17,10 +17,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from relpose_cli.data.procedural import procedural_spec
-from relpose_cli.data.render import Camera, Lights
-from relpose_cli.data.synthetic import Degrade, background, look_at_np, mask_box, render_frame
 from relpose_cli.io import atomic_path, write_text_atomic
+from relpose_cli.synthetic.objects import load_object
+from relpose_cli.synthetic.procedural import procedural_spec
+from relpose_cli.synthetic.render import Camera, Lights
+from relpose_cli.synthetic.sequences import Degrade, background, look_at_np, mask_box, render_frame
 
 CONVENTION = "opencv world-to-camera: x_cam = R @ X_world + t"
 # (set name, procedural category, instance seed, number of views, rng seed)
@@ -48,7 +49,7 @@ def make_set(out: Path, name: str, category: str, seed: int, n_views: int, rng_s
     """Render one photo set into out/name and return its folder."""
     rng = np.random.default_rng(rng_seed)
     spec = procedural_spec(category, seed)
-    obj = spec.load()
+    obj = load_object(spec)
     lights = Lights.random(rng)
     folder = out / name
     (folder / "images").mkdir(parents=True, exist_ok=True)
@@ -84,7 +85,7 @@ def make_set(out: Path, name: str, category: str, seed: int, n_views: int, rng_s
 
 def main(argv: list[str] | None = None) -> int:
     """Write every sample set; returns the exit code."""
-    ap = argparse.ArgumentParser(prog="python -m relpose_cli.data.make_samples")
+    ap = argparse.ArgumentParser(prog="python -m relpose_cli.synthetic.samples")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[2] / "sample_images"))
     a = ap.parse_args(argv)
     out = Path(a.out)

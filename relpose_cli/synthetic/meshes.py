@@ -20,16 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
-from relpose_cli.data.render import (
+from relpose_cli.errors import RelposeError
+from relpose_cli.log import logger
+from relpose_cli.synthetic.procedural import ASYM_TEXTURES, random_color
+from relpose_cli.synthetic.render import (
     MODE_SOLID,
     MODE_TRIPLANAR,
     MODE_UV,
-    ObjectSpec,
     Part,
     RenderObject,
 )
-from relpose_cli.errors import RelposeError
-from relpose_cli.log import logger
+from relpose_cli.synthetic.spec import ObjectSpec
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 ARCHIVES = ("ycb", "gso")
@@ -240,7 +241,6 @@ def _geometry_parts(geom, rng: np.random.Generator) -> list[Part]:
 
 def _untextured(pos, normals, faces, rng: np.random.Generator) -> Part:
     """A random material colour, or half the time a procedural triplanar texture."""
-    from relpose_cli.data.procedural import ASYM_TEXTURES, random_color
 
     if rng.random() < 0.5:
         tex = ASYM_TEXTURES[int(rng.integers(len(ASYM_TEXTURES)))](rng)

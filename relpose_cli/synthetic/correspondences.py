@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relpose_cli.data.render import Camera
+from relpose_cli.synthetic.render import Camera
 
 DEPTH_TOLERANCE = 0.01  # relative depth disagreement still counted as the same surface
 
