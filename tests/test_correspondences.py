@@ -104,3 +104,50 @@ def test_self_occlusion_on_a_procedural_object():
     seen = sample_depth(d_j, c.pixels_j[inside])
     on_object = np.isfinite(seen)
     assert on_object.sum() > 50 and (seen[on_object] < z_j[on_object]).mean() > 0.95
+
+
+@pytest.mark.parametrize("category", ["mug", "chair"])
+def test_rendered_sequence_crops_carry_depth_and_cameras(category):
+    """render_views(return_depth=True): crop depth + crop cameras give consistent labels."""
+    from relpose_cli.synthetic.procedural import procedural_spec
+    from relpose_cli.synthetic.sequences import render_views
+
+    _renderer()
+    rng = np.random.default_rng(3)
+    imgs, R, depths, cams = render_views(procedural_spec(category, 2), 4, rng, image_size=96,
+                                         mode="sphere", realism=0.0, return_depth=True)
+    assert depths.shape == (4, 96, 96) and len(cams) == 4
+    for v in range(4):
+        assert np.allclose(cams[v].R, R[v]) and cams[v].width == 96
+        rows, cols = np.nonzero(np.isfinite(depths[v]))
+        X = backproject(depths[v], cams[v], np.stack([cols + 0.5, rows + 0.5], 1) * 1.0)
+        assert 0.05 < len(X) / 96**2 < 0.9
+        assert np.linalg.norm(X, axis=1).max() < 1.03  # every object fits the unit sphere
+    # the view that shares most with view 0: its depth puts the matches where view 0 saw them,
+    # within about a crop pixel (~0.03 here; more only at grazing angles)
+    pairs = [correspondences(depths[0], cams[0], depths[j], cams[j], stride=4) for j in (1, 2, 3)]
+    k = int(np.argmax([p.visible.sum() for p in pairs]))
+    c = pairs[k]
+    assert c.visible.sum() > 50
+    back = backproject(depths[k + 1], cams[k + 1], c.pixels_j[c.visible])
+    err = np.linalg.norm(back - c.points[c.visible], axis=1)
+    assert np.median(err) < 0.015 and np.percentile(err, 90) < 0.03
+
+
+def test_cache_with_depth_gives_labels_for_any_two_views(tmp_path):
+    from relpose_cli.errors import RelposeError
+    from relpose_cli.synthetic.procedural import procedural_spec
+    from relpose_cli.synthetic.sequences import build_cache, shard_views
+
+    _renderer()
+    objs = [procedural_spec("toy_car", 1)]
+    (path,) = build_cache(tmp_path / "d", n_sequences=1, views_per_seq=3, image_size=64,
+                          objects=objs, quiet=True, depth=True, realism=0.0)
+    depth, cams = shard_views(path, 0)
+    assert depth.shape == (3, 64, 64) and np.isfinite(depth).mean() > 0.05
+    c = correspondences(depth[0], cams[0], depth[1], cams[1], stride=4)
+    assert len(c.pixels_i) > 10 and c.visible.dtype == bool
+    (plain,) = build_cache(tmp_path / "p", n_sequences=1, views_per_seq=3, image_size=64,
+                           objects=objs, quiet=True)
+    with pytest.raises(RelposeError, match="--depth"):
+        shard_views(plain, 0)

@@ -281,13 +281,13 @@ def test_load_models_skips_the_network_for_geometry_only(monkeypatch):
 
 def test_synthetic_views_carry_their_crop_intrinsics():
     from relpose_cli.synthetic.objects import list_objects
-    from relpose_cli.synthetic.sequences import crop_resize, render_views
+    from relpose_cli.synthetic.sequences import crop_intrinsics, crop_resize, render_views
 
     spec = list_objects()["test"][0]
     rng = np.random.default_rng(0)
     _, _, boxes, cams = render_views(spec, 2, rng, image_size=64, return_boxes=True)
     for cam, box in zip(cams, boxes, strict=True):
-        K = ev.crop_intrinsics(cam.K, box, 64)
+        K = crop_intrinsics(cam.K, box, 64)
         assert ev.plausible_K(K, 64, 64)
         # K projects like the full camera shifted to the crop origin and scaled to the crop
         X = np.array([0.05, -0.03, 0.02])

@@ -601,22 +601,6 @@ def _round_robin(specs: list[Any], count: int) -> list[Any]:
     return out
 
 
-def crop_intrinsics(K: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
-    """K (3, 3) of a (size, size) crop of the square `box` of a frame with intrinsics K.
-
-    The box is rounded outward to whole pixels as `relpose_cli.synthetic.sequences.crop_resize`
-    does (origin floor(x1), floor(y1); side ceil of the larger extent), then scaled to `size`.
-    """
-    x1, y1 = math.floor(box[0]), math.floor(box[1])
-    side = max(math.ceil(max(box[2] - x1, box[3] - y1)), 1)
-    s = size / side
-    out = np.asarray(K, dtype=np.float64).copy()
-    out[0, 2] -= x1
-    out[1, 2] -= y1
-    out[:2] *= s
-    return out
-
-
 def synthetic_dataset(
     n_objects: int = 8, n_views: int = 20, image_size: int = 224, seed: int = 0,
     categories: list[str] | None = None,
@@ -656,7 +640,7 @@ def synthetic_dataset(
             name=name, category=spec.category, group=group,
             image_paths=[Path(f"{spec.category}/{name}/{i:03d}.png") for i in range(v)],
             R=np.asarray(R, dtype=np.float64), t=np.tile([0.0, 0.0, 1.0], (v, 1)),
-            K=np.stack([crop_intrinsics(c.K, b, image_size) for c, b in zip(cams, boxes,
+            K=np.stack([synthetic.crop_intrinsics(c.K, b, image_size) for c, b in zip(cams, boxes,
                                                                             strict=True)]),
             sizes=np.full((v, 2), image_size, dtype=np.int64),
         ))

@@ -30,6 +30,7 @@ import numpy as np
 
 from relpose_cli.errors import RelposeError
 from relpose_cli.log import logger
+from relpose_cli.synthetic.correspondences import sample_depth
 from relpose_cli.synthetic.meshes import cache_dir
 from relpose_cli.synthetic.objects import list_objects, load_object
 from relpose_cli.synthetic.procedural import procedural_spec, random_color
@@ -365,13 +366,51 @@ class Degrade:
 
 
 def render_frame(
-    obj: RenderObject, cam: Camera, lights: Lights, bg: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Render and composite over `bg` -> image (H, W, 3) float32 and alpha (H, W)."""
-    rgb, alpha = get_renderer().render(obj, cam, lights)
+    obj: RenderObject, cam: Camera, lights: Lights, bg: np.ndarray, with_depth: bool = False
+) -> tuple[np.ndarray, ...]:
+    """Render and composite over `bg` -> image (H, W, 3) float32 and alpha (H, W)
+    (and with_depth: the camera depth (H, W), inf off the object)."""
+    rgb, alpha, *depth = get_renderer().render(obj, cam, lights, with_depth=with_depth)
     # MSAA resolves premultiplied colour (cleared to transparent black): over = rgb + bg (1 - a)
     img = rgb.astype(np.float32) + bg * (1.0 - alpha[..., None])
-    return img, alpha
+    return (img, alpha, *depth)
+
+
+def crop_intrinsics(K: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
+    """K (3, 3) of a (size, size) crop of the square `box` of a frame with intrinsics K.
+
+    The box is rounded outward to whole pixels as `crop_resize` does (origin floor(x1),
+    floor(y1); side ceil of the larger extent), then scaled to `size`.
+    """
+    x1, y1 = math.floor(box[0]), math.floor(box[1])
+    side = max(math.ceil(max(box[2] - x1, box[3] - y1)), 1)
+    s = size / side
+    out = np.asarray(K, dtype=np.float64).copy()
+    out[0, 2] -= x1
+    out[1, 2] -= y1
+    out[:2] *= s
+    return out
+
+
+def crop_depth(depth: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
+    """The (size, size) depth of the crop `crop_resize` cuts: the frame depth at each crop
+    pixel's centre (bilinear on the object, never averaged across its silhouette)."""
+    x1, y1 = math.floor(box[0]), math.floor(box[1])
+    side = max(math.ceil(max(box[2] - x1, box[3] - y1)), 1)
+    centres = (np.arange(size) + 0.5) * side / size
+    uu, vv = np.meshgrid(x1 + centres, y1 + centres)
+    pix = np.stack([uu.ravel(), vv.ravel()], 1)
+    h, w = depth.shape
+    inside = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
+    out = np.full(len(pix), np.inf)
+    out[inside] = sample_depth(depth, pix[inside])
+    return out.reshape(size, size).astype(np.float32)
+
+
+def crop_camera(cam: Camera, box: np.ndarray, size: int) -> Camera:
+    """The camera of a (size, size) crop of `box` of the frame `cam` renders."""
+    K = crop_intrinsics(cam.K, box, size)
+    return Camera(cam.R, cam.t, K[0, 0], K[1, 1], K[0, 2], K[1, 2], size, size)
 
 
 def render_views(
@@ -382,12 +421,15 @@ def render_views(
     mode: str = "band",
     realism: float = 1.0,
     return_boxes: bool = False,
+    return_depth: bool = False,
 ):
     """Render one sequence of `n_views` crops of `obj`.
 
     Returns images (V, S, S, 3) uint8 and R_cam_from_world (V, 3, 3) float64 (OpenCV; camera
     centres at distance d from the origin with t = (0, 0, d)). With `return_boxes`, also the
-    square crop boxes (V, 4) in full-frame pixels and the full-frame cameras.
+    square crop boxes (V, 4) in full-frame pixels and the full-frame cameras. With
+    `return_depth`, last, the crops' depth (V, S, S) float32 (inf off the object) and their own
+    cameras (`crop_camera`): what `synthetic.correspondences` needs for dense labels.
     `realism` scales the degradations (0 = clean renders).
     """
     ro = load_object(obj) if isinstance(obj, ObjectSpec) else obj
@@ -402,6 +444,7 @@ def render_views(
     base_d = rng.uniform(2.0, 4.5)
     degrade = Degrade(rng, realism)
     images = np.empty((n_views, image_size, image_size, 3), np.uint8)
+    depths = np.empty((n_views, image_size, image_size), np.float32) if return_depth else None
     boxes, cams = [], []
     for v in range(n_views):
         d = base_d * rng.uniform(0.9, 1.1)
@@ -411,18 +454,21 @@ def render_views(
             _, sa = get_renderer().render(shadow, cam, lights)
             sa = cv2.GaussianBlur(sa, (0, 0), shadow_blur)
             bg = bg * (1.0 - shadow_k * sa[..., None])
-        img, alpha = render_frame(ro, cam, lights, bg)
+        img, alpha, *depth = render_frame(ro, cam, lights, bg, with_depth=return_depth)
         box = mask_box(alpha)
         if box is None:  # object outside the view: should not happen with look-at cameras
             box = np.array([0, 0, frame, frame], np.float64)
         sq = jitter_box(box, rng)
         crop = crop_resize(img, sq, image_size)
         images[v] = degrade(crop)
+        if depths is not None:
+            depths[v] = crop_depth(depth[0], sq, image_size)
         boxes.append(sq)
         cams.append(cam)
-    if return_boxes:
-        return images, Rs, np.stack(boxes), cams
-    return images, Rs
+    out = (images, Rs) + ((np.stack(boxes), cams) if return_boxes else ())
+    if return_depth:
+        out += (depths, [crop_camera(c, b, image_size) for c, b in zip(cams, boxes, strict=True)])
+    return out
 
 
 # ----------------------------------------------------------------------------- splits
@@ -446,7 +492,7 @@ def _split_code(split: str) -> int:
 def render_shard(
     path: Path, k: int, objects: Sequence[ObjectSpec], n: int, split: str, views_per_seq: int,
     image_size: int, seed: int, mode_mix: float, mesh_fraction: float, realism: float,
-    on_sequence=None,
+    on_sequence=None, depth: bool = False,
 ) -> Path:
     """Render shard `k` (n sequences) from an rng seeded by (seed, split, k) and write it."""
     from relpose_cli.io import atomic_path
@@ -454,16 +500,28 @@ def render_shard(
     rng = np.random.default_rng([seed, _split_code(split), k])
     imgs = np.empty((n, views_per_seq, image_size, image_size, 3), np.uint8)
     rots = np.empty((n, views_per_seq, 3, 3), np.float32)
+    extra: dict[str, np.ndarray] = {}
+    if depth:
+        extra = {"depth": np.empty((n, views_per_seq, image_size, image_size), np.float16),
+                 "K": np.empty((n, views_per_seq, 3, 3), np.float32),
+                 "t": np.empty((n, views_per_seq, 3), np.float32)}
     names, cats, syms = [], [], []
     for i in range(n):
         obj = _pick(objects, rng, mesh_fraction)
         mode = "sphere" if rng.random() < mode_mix else "band"
         try:
-            imgs[i], R = render_views(obj, views_per_seq, rng, image_size, mode, realism)
+            out = render_views(obj, views_per_seq, rng, image_size, mode, realism,
+                               return_depth=depth)
         except Exception as e:  # noqa: BLE001 - one broken mesh must not stop the cache
             logger.warning("render of %s failed (%s); using a procedural box", obj.name, e)
             obj = procedural_spec("box", int(rng.integers(1 << 30)))
-            imgs[i], R = render_views(obj, views_per_seq, rng, image_size, mode, realism)
+            out = render_views(obj, views_per_seq, rng, image_size, mode, realism,
+                               return_depth=depth)
+        imgs[i], R = out[0], out[1]
+        if depth:
+            extra["depth"][i] = out[2]
+            extra["K"][i] = np.stack([c.K for c in out[3]])
+            extra["t"][i] = np.stack([c.t for c in out[3]])
         rots[i] = R
         names.append(obj.name)
         cats.append(obj.category)
@@ -473,7 +531,7 @@ def render_shard(
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, images=imgs, rotations=rots, names=np.array(names),
-                                categories=np.array(cats), symmetry=np.array(syms))
+                                categories=np.array(cats), symmetry=np.array(syms), **extra)
     return path
 
 
@@ -492,6 +550,7 @@ def build_cache(
     objects: Sequence[ObjectSpec] | None = None,
     shards: Sequence[int] | None = None,
     split_seed: int = 0,
+    depth: bool = False,
 ) -> list[Path]:
     """Render `n_sequences` sequences of `split` objects into `.npz` shards in `out_dir`.
 
@@ -501,8 +560,9 @@ def build_cache(
     a rerun (resumable). `mode_mix` is the fraction of sequences with whole-sphere cameras (the
     rest use the band); `mesh_fraction` the share of real-mesh objects when meshes are present.
     `shards` restricts the work to those shard indices (parallel workers); `objects` overrides
-    the split's object list, which is otherwise `list_objects(split_seed)[split]`. Returns all
-    shard paths.
+    the split's object list, which is otherwise `list_objects(split_seed)[split]`. `depth` also
+    stores each crop's depth (B, V, S, S) float16 (inf off the object) and camera (K (B, V, 3, 3),
+    t (B, V, 3)), the dense labels of `shard_views`. Returns all shard paths.
     """
     from relpose_cli.cli.common import progress
     from relpose_cli.io import write_text_atomic
@@ -520,7 +580,7 @@ def build_cache(
     paths = [out / f"shard_{k:05d}.npz" for k in range(n_shards)]
     meta = dict(format=SHARD_FORMAT, split=split, sequences=n_sequences, views=views_per_seq,
                 image_size=image_size, seed=seed, mode_mix=mode_mix, shard_size=shard_size,
-                mesh_fraction=mesh_fraction, realism=realism, split_seed=split_seed)
+                mesh_fraction=mesh_fraction, realism=realism, split_seed=split_seed, depth=depth)
     write_text_atomic(out / "meta.json", json.dumps(meta, indent=1) + "\n")
     todo = range(n_shards) if shards is None else shards
     t0, done = time.time(), 0
@@ -533,7 +593,7 @@ def build_cache(
                 bar.advance(task, b)
                 continue
             render_shard(paths[k], k, objects, b, split, views_per_seq, image_size, seed,
-                         mode_mix, mesh_fraction, realism, lambda: bar.advance(task, 1))
+                         mode_mix, mesh_fraction, realism, lambda: bar.advance(task, 1), depth)
             done += b
     if done:
         dt = time.time() - t0
@@ -547,6 +607,19 @@ def shard_paths(cache_dir: str | Path) -> list[Path]:
     if not paths:
         raise RelposeError(f"no rendered shards (shard_*.npz) in {cache_dir}")
     return paths
+
+
+def shard_views(path: str | Path, i: int) -> tuple[np.ndarray, list[Camera]]:
+    """Depth (V, S, S) float32 and crop cameras of sequence i of a shard written with depth."""
+    with np.load(path) as z:
+        if "depth" not in z:
+            raise RelposeError(f"{path} has no depth: render it with --depth")
+        depth, K, t, R = z["depth"][i], z["K"][i], z["t"][i], z["rotations"][i]
+    size = depth.shape[-1]
+    cams = [Camera(R[v].astype(np.float64), t[v].astype(np.float64), float(K[v, 0, 0]),
+                   float(K[v, 1, 1]), float(K[v, 0, 2]), float(K[v, 1, 2]), size, size)
+            for v in range(len(depth))]
+    return depth.astype(np.float32), cams
 
 
 def iter_cache(cache_dir: str | Path) -> Iterator[tuple[np.ndarray, np.ndarray, dict]]:
@@ -627,12 +700,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--shard-size", type=int, default=64)
     ap.add_argument("--realism", type=float, default=1.0, help="degradation strength (0 = off)")
     ap.add_argument("--workers", type=int, default=1, help="processes (each renders shards)")
+    ap.add_argument("--depth", action="store_true",
+                    help="also store each view's depth and camera (dense correspondence labels)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     kw = dict(split=a.split, n_sequences=a.sequences, views_per_seq=a.views,
               image_size=a.size, seed=a.seed, mode_mix=a.sphere, shard_size=a.shard_size,
-              mesh_fraction=a.mesh_fraction, realism=a.realism, split_seed=a.split_seed)
+              mesh_fraction=a.mesh_fraction, realism=a.realism, split_seed=a.split_seed,
+              depth=a.depth)
     try:
         if a.workers > 1:
             _parallel(a.out, a.workers, kw)
