@@ -131,6 +131,23 @@ def _official_checkpoint(tmp_path, layout: str, wrap: bool = True):
     return net, path
 
 
+def _reference_official_energy(state: dict, layout: str, f1, f2, R_official):
+    """The official forward written out from the key layout (independent of our modules)."""
+    s = {k.removeprefix("module."): v for k, v in state.items()}
+    x = R_official.reshape(-1, 9, 1) * s["embedding"]
+    pe = torch.cat([torch.sin(x.flatten(1)), torch.cos(x.flatten(1))], -1)
+    h = torch.cat([f1, f2], -1) @ s["embed_feature.weight"].T + s["embed_feature.bias"]
+    h = h + pe @ s["embed_query.weight"].T + s["embed_query.bias"]
+    act = torch.nn.functional.leaky_relu
+    h = act(h) @ s["layers.1.weight"].T + s["layers.1.bias"]
+    h = act(h) @ s["layers.3.weight"].T + s["layers.3.bias"]
+    if layout == "v2":
+        h = act(h) @ s["layers.5.weight"].T + s["layers.5.bias"]
+    else:
+        h = h @ s["layers.4.weight"].T + s["layers.4.bias"]
+    return h[:, 0]
+
+
 @pytest.mark.parametrize("layout,wrap", [("v2", True), ("v1", True), ("v2", False)])
 def test_official_checkpoint_loads_and_matches_its_own_forward(tmp_path, layout, wrap):
     net, path = _official_checkpoint(tmp_path, layout, wrap)
@@ -152,6 +169,10 @@ def test_official_checkpoint_loads_and_matches_its_own_forward(tmp_path, layout,
     corr = torch.corrcoef(torch.stack([ours.double(), ref.double()]))[0, 1]
     assert ref.std() > 1e-3 and corr > 0.999
     assert torch.allclose(ours, ref, atol=1e-4, rtol=1e-4)
+    # and both equal the official forward written out from the saved tensors alone
+    written = _reference_official_energy(state, layout, feats[:1], feats[1:],
+                                         (R1.mT @ R2).float())
+    assert torch.allclose(ours, written, atol=1e-4, rtol=1e-4)
 
 
 def test_official_bare_state_dict_and_float_bases_load(tmp_path):
