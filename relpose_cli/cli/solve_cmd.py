@@ -34,7 +34,8 @@ def _validate(method: str, iterations: int | None, samples: int | None, distance
               geometry: str = "off", geometry_weight: float = 1.0) -> None:
     from relpose_cli.inference.geometry import check_mode
 
-    check_mode(geometry)
+    if geometry != "colmap":
+        check_mode(geometry)
     if not (geometry_weight >= 0 and math.isfinite(geometry_weight)):
         raise RelposeError(f"--geometry-weight must be non-negative, got {geometry_weight}")
     if method not in METHODS:
@@ -102,6 +103,27 @@ def _geometry_factors(photo_set, crops, focal: float | None, bar) -> tuple[dict,
     full = [read_image(p) for p in photo_set.paths]
     factors = estimate_geometry_factors(full, [c.box for c in crops], Ks, progress=bar)
     return factors, {s: sources.count(s) for s in sorted(set(sources))}
+
+
+def _colmap_hybrid(photo_set, crops, model, images, seed: int, focal: float | None, bar):
+    """`--geometry colmap`: pycolmap on the photos (features inside the crop boxes), its
+    cameras kept, the rest placed by the learned energies. Returns the result and the focal to
+    write: --focal, else COLMAP's refined shared focal when it registered enough images."""
+    from relpose_cli.inference.colmap_engine import reconstruct
+    from relpose_cli.inference.pipeline import MIN_REGISTERED, colmap_hybrid_rotations
+
+    task = bar.add_task("COLMAP reconstruction", total=None)
+    whole = all(s == "whole" for s in photo_set.box_sources) if photo_set.box_sources else True
+    recon = reconstruct(photo_set.paths, photo_set.sizes,
+                        None if whole else [c.box for c in crops], photo_set.orientations,
+                        seed=seed)
+    bar.update(task, total=1, completed=1)
+    res = colmap_hybrid_rotations(model, images, recon, seed=seed, progress=bar)
+    source = "option" if focal is not None else "default"
+    if focal is None and len(recon.rotations) >= MIN_REGISTERED and recon.focal:
+        focal, source = recon.focal, "colmap"
+    res.settings["focal_source"] = source
+    return res, focal
 
 
 def _gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
@@ -194,7 +216,9 @@ def command(
         str,
         typer.Option(help="Two-view SIFT geometry: auto = added to the learned energies where a "
                      "pair has a trustworthy estimate, then refined; off = learned only; "
-                     "only = geometry alone (no model)."),
+                     "only = geometry alone (no model); colmap = pycolmap's reconstruction of "
+                     "the photos, its cameras kept, the learned energies placing the rest "
+                     "(experimental)."),
     ] = "auto",
     geometry_weight: Annotated[
         float, typer.Option(help="Weight λ of the geometric factors (--geometry auto / only).")
@@ -212,8 +236,8 @@ def command(
 
     _validate(method, iterations, samples, distance, focal, grid_level, coarse_level, geometry,
               geometry_weight)
-    if register is not None and geometry == "only":
-        raise RelposeError("--geometry only cannot be combined with --register")
+    if register is not None and geometry in ("only", "colmap"):
+        raise RelposeError(f"--geometry {geometry} cannot be combined with --register")
     box = check_mode(box)
     _check_parent(out, "output")
     _check_parent(save_boxes, "box file")
@@ -234,7 +258,9 @@ def command(
         table_opts["coarse_level"] = None if coarse_level == grid_level else coarse_level
 
     with progress(quiet) as bar:
-        if old is None:
+        if old is None and geometry == "colmap":
+            res, focal = _colmap_hybrid(photo_set, crops, model, images, seed, focal, bar)
+        elif old is None:
             factors, focal_sources = {}, {}
             if geometry != "off":
                 factors, focal_sources = _geometry_factors(photo_set, crops, focal, bar)

@@ -40,7 +40,12 @@ from relpose_cli.inference.solvers import (
     register,
     sequential,
 )
-from relpose_cli.inference.solvers.base import ProgressFn, camera_confidence, joint_score
+from relpose_cli.inference.solvers.base import (
+    ProgressFn,
+    camera_confidence,
+    joint_score,
+    regauge,
+)
 from relpose_cli.log import logger
 
 FAST_TABLE = {"level": 3, "coarse_level": 1, "top_cells": 32}
@@ -261,3 +266,54 @@ def pairwise_accuracy(
 
     errors = relative_rotation_errors(R_pred, R_gt)
     return {t: accuracy(errors, t) for t in thresholds}
+
+
+MIN_REGISTERED = 3  # fewer COLMAP-registered images than this: solve learned-only
+
+
+def colmap_hybrid_rotations(
+    model, images: Tensor, recon, seed: int = 0, progress=None
+) -> SolveResult:
+    """Hybrid v2: COLMAP's cameras kept fixed, the learned energies place the rest.
+
+    recon: a `colmap_engine.Reconstruction` of the same N images. With fewer than
+    MIN_REGISTERED registered images this is exactly `estimate_rotations(model, images,
+    seed=seed)` (learned only, geometry off). Otherwise the joint learned solution (MST, then
+    coordinate ascent) is rotated onto COLMAP's frame (the rotation that best maps its
+    registered cameras onto COLMAP's), those cameras are replaced by COLMAP's, and coordinate
+    ascent moves only the others against all pairs. Starting from the joint solution, rather
+    than adding the other cameras one by one to the registered ones, keeps what the pairs among
+    the unregistered images say.
+    """
+    n = images.shape[0]
+    registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
+                  if 0 <= k < n}
+    extra = {"geometry": "colmap", "colmap_mapper": recon.mapper,
+             "colmap_registered": len(registered)}
+    if len(registered) < MIN_REGISTERED:
+        res = estimate_rotations(model, images, seed=seed, progress=progress)
+        res.settings.update(extra, colmap_used=False)
+        return res
+    scorer = build_scorer(model, images, progress=progress)
+    gen = torch.Generator().manual_seed(seed)
+    new = [k for k in range(n) if k not in registered]
+    if new:
+        learned = coordinate_ascent(scorer, mst(scorer).rotations, gen).rotations.double()
+        keys = sorted(registered)
+        M = sum(learned[k].T @ registered[k] for k in keys)  # argmax_G Σ tr(Gᵀ R_kᵀ C_k)
+        U, _, Vh = torch.linalg.svd(M)
+        G = U @ torch.diag(torch.tensor([1.0, 1.0, float(torch.det(U @ Vh))],
+                                        dtype=U.dtype)) @ Vh
+        init = learned @ G
+        for k in keys:
+            init[k] = registered[k]
+        R = coordinate_ascent(scorer, init, gen, free=new,
+                              progress=_task(progress, "iterations")).rotations
+    else:
+        R = torch.stack([registered[k] for k in range(n)])
+    with torch.no_grad():
+        history = [float(joint_score(scorer, R))]
+    R = regauge(R)
+    settings = {"method": "coordinate-ascent", "seed": seed, "new": new, **extra,
+                "colmap_used": True}
+    return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)
