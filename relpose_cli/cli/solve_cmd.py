@@ -120,7 +120,10 @@ def _colmap_hybrid(photo_set, crops, model, images, seed: int, focal: float | No
     bar.update(task, total=1, completed=1)
     res = colmap_hybrid_rotations(model, images, recon, seed=seed, progress=bar)
     source = "option" if focal is not None else "default"
-    if focal is None and len(recon.rotations) >= MIN_REGISTERED and recon.focal:
+    longest = max(max(size) for size in photo_set.sizes)
+    # a 3-view model can converge on any focal: keep fields of view between ~10° and ~100°
+    plausible = recon.focal is not None and 0.4 * longest <= recon.focal <= 6 * longest
+    if focal is None and len(recon.rotations) >= MIN_REGISTERED and plausible:
         focal, source = recon.focal, "colmap"
     res.settings["focal_source"] = source
     return res, focal
