@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 
 from relpose_cli.cli.app import app
 from relpose_cli.data.folder import GT_FILE, load_photo_set
-from relpose_cli.data.sampling import random_indices, uniform_indices
+from relpose_cli.data.sampling import draws
 from relpose_cli.inference.pipeline import pairwise_accuracy
 
 MODES = ("masks", "auto", "whole")
@@ -71,10 +71,7 @@ def main() -> None:
     print("| N | draw | " + " | ".join(f"{m} Acc@15 / 30" for m in MODES) + " |")
     print("|---|---|" + "---|" * len(MODES))
     for n in (int(v) for v in args.ns.split(",")):
-        draws = [("uniform", uniform_indices(len(src), n))]
-        draws += [(f"random {d}", random_indices(len(src), n, args.seed + d))
-                  for d in range(args.draws)]
-        for label, idx in draws:
+        for label, idx in draws(len(src), n, args.draws, args.seed):
             accs = {}
             for mode in MODES:
                 with tempfile.TemporaryDirectory(prefix="relpose-autobox-") as tmp:

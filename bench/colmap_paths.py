@@ -30,6 +30,7 @@ from relpose_cli.data.folder import load_photo_set
 from relpose_cli.data.images import MASK_THRESHOLD, read_mask
 from relpose_cli.data.sampling import sample_indices
 from relpose_cli.eval.colmap_baseline import rotations_from_registered
+from relpose_cli.inference.colmap_engine import run_mapper
 from relpose_cli.inference.pipeline import pairwise_accuracy
 
 CONFIGS = [  # (mapper, masks, calibrate)
@@ -77,14 +78,7 @@ def run_config(photo_set, idx, mapper: str, masks: bool, calibrate: bool, max_si
         out = tmp / "sparse"
         out.mkdir()
         try:
-            if mapper == "global":
-                opts = pycolmap.GlobalPipelineOptions()
-                opts.random_seed = seed
-                maps = pycolmap.global_mapping(db, images, out, options=opts)
-            else:
-                opts = pycolmap.IncrementalPipelineOptions()
-                opts.random_seed = seed
-                maps = pycolmap.incremental_mapping(db, images, out, options=opts)
+            maps = run_mapper(pycolmap, db, images, out, mapper, seed)
         except Exception:  # noqa: BLE001 - a failed reconstruction registers nothing
             maps = {}
         t3 = time.perf_counter()

@@ -31,7 +31,7 @@ from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed
 
 from relpose_cli.data.folder import load_crops, load_photo_set  # noqa: E402
 from relpose_cli.data.images import to_tensor  # noqa: E402
-from relpose_cli.data.sampling import random_indices, uniform_indices  # noqa: E402
+from relpose_cli.data.sampling import draws  # noqa: E402
 from relpose_cli.inference.colmap_engine import reconstruct  # noqa: E402
 from relpose_cli.inference.pipeline import (  # noqa: E402
     colmap_hybrid_rotations,
@@ -91,10 +91,7 @@ def main() -> None:
     print("|---|---|" + "---|" * (len(METHODS) + 5))
     rows = []
     for n in (int(v) for v in args.ns.split(",")):
-        draws = [("uniform", uniform_indices(len(src), n))]
-        draws += [(f"random {d}", random_indices(len(src), n, args.seed + d))
-                  for d in range(args.draws)]
-        for label, idx in draws:
+        for label, idx in draws(len(src), n, args.draws, args.seed):
             r = run_draw(src, idx, model)
             rows.append((n, r))
             focal = f"{r['focal']:.0f}" if r["focal"] else "–"

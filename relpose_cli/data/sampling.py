@@ -63,3 +63,11 @@ def sample_indices(
     if sampling == "uniform":
         return uniform_indices(n_frames, n)
     return random_indices(n_frames, n, sequence_seed(seed, key, n))
+
+
+def draws(n_frames: int, n: int, random_draws: int, seed: int = 0) -> list[tuple[str, np.ndarray]]:
+    """("uniform", indices) then ("random k", indices) for k < random_draws: the frame subsets
+    the benches score a posed photo set on."""
+    out = [("uniform", uniform_indices(n_frames, n))]
+    return out + [(f"random {k}", random_indices(n_frames, n, seed + k))
+                  for k in range(random_draws)]

@@ -39,6 +39,18 @@ class Reconstruction:
     mapper: str = "global"
 
 
+def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
+               seed: int) -> dict:
+    """pycolmap's global or incremental mapper on a matched database -> its reconstructions."""
+    if mapper == "global":
+        opts = pycolmap.GlobalPipelineOptions()
+        opts.random_seed = seed
+        return pycolmap.global_mapping(database, images, out, options=opts)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = seed
+    return pycolmap.incremental_mapping(database, images, out, options=opts)
+
+
 def _write_masks(folder: Path, names: Sequence[str], sizes: Sequence[tuple[int, int]],
                  boxes: Sequence | None) -> bool:
     """COLMAP mask files (white = keep features) from object boxes; False when there are none."""
@@ -111,14 +123,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str,
                                       reader_options=reader, extraction_options=extraction,
                                       device=pycolmap.Device.cpu)
             pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-            if mapper == "global":
-                opts = pycolmap.GlobalPipelineOptions()
-                opts.random_seed = seed
-                maps = pycolmap.global_mapping(db, images, out, options=opts)
-            else:
-                opts = pycolmap.IncrementalPipelineOptions()
-                opts.random_seed = seed
-                maps = pycolmap.incremental_mapping(db, images, out, options=opts)
+            maps = run_mapper(pycolmap, db, images, out, mapper, seed)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
             logger.warning("COLMAP reconstruction failed (%s): learned energies only", e)
             return Reconstruction(mapper=mapper)
