@@ -95,6 +95,7 @@ def reconstruct(
 
 def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str,
                  seed: int) -> Reconstruction:
+    pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
     names = [f"{k:03d}{Path(p).suffix.lower()}" for k, p in enumerate(paths)]
     with tempfile.TemporaryDirectory(prefix="relpose-colmap-") as tmp:
         tmp_path = Path(tmp)
