@@ -16,9 +16,9 @@ with the crops' true intrinsics (an upper bound: `relpose solve` does not know t
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -26,14 +26,17 @@ import cv2
 import numpy as np
 import torch
 
-from relpose_cli.data.images import to_tensor
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from descriptor_matching import (  # noqa: E402  (what the pair benches share)
+    load_pair_bench,
+    pair_bench_parser,
+    random_pairs,
+)
+
 from relpose_cli.eval.metrics import accuracy_row
 from relpose_cli.geometry.rotations import rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
-from relpose_cli.model.backbone import EfficientNetLite0
-from relpose_cli.model.descriptors import STRIDE, DescriptorHead, hypercolumn
-from relpose_cli.model.weights import load_model
-from relpose_cli.synthetic.sequences import shard_paths, shard_views
+from relpose_cli.model.descriptors import STRIDE, hypercolumn
 
 
 def mutual_matches(a: torch.Tensor, b: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -98,40 +101,21 @@ def _angle(R: torch.Tensor) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--test", type=Path, default=Path("cache/dense_test"))
-    ap.add_argument("--head", type=Path, default=Path("cache/dense_train/descriptor_head.pt"))
-    ap.add_argument("--pairs", type=int, default=300)
-    ap.add_argument("--level", type=int, default=1)
+    ap = pair_bench_parser(__doc__.splitlines()[0], 300)
     ap.add_argument("--min-inliers", type=int, default=15)
     ap.add_argument("--threshold", type=float, default=4.0, help="RANSAC threshold (pixels)")
     ap.add_argument("--vote-weight", type=float, default=1.0,
                     help="matches worth one nat of the model's energy in 'votes + model'")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
-    seqs = []
-    for p in shard_paths(args.test):
-        with np.load(p) as z:
-            images = z["images"]
-        for i in range(len(images)):
-            seqs.append((images[i], shard_views(p, i)[1]))
-    model = load_model(None)
-    backbone = EfficientNetLite0(pretrained=True).eval()
-    head = DescriptorHead()
-    head.load_state_dict(torch.load(args.head))
-    head.eval()
+    seqs, model, backbone, head = load_pair_bench(args.test, args.head)
     grid = healpix_grid(args.level).float()
     errs: dict[str, list[float]] = {"bundled model": [], "dense two-view": [], "combined": [],
                                     "epipolar votes": [], "votes + model": []}
     used, baselines, start = 0, [], time.time()
     with torch.no_grad():
-        for _ in range(args.pairs):
-            images, cams = seqs[int(rng.integers(len(seqs)))]
-            i, j = (int(v) for v in rng.choice(len(images), 2, replace=False))
-            x = to_tensor([images[i], images[j]])
+        for x, cam_i, cam_j in random_pairs(seqs, args.pairs, rng):
             feats = model.encode(x)
             energy = model.energies(feats[:1], feats[1:], grid)[0].double()
             best = grid[int(energy.argmax())].double()
@@ -139,11 +123,11 @@ def main() -> None:
             cells = desc.shape[-1]
             src, dst = mutual_matches(desc[0].flatten(1), desc[1].flatten(1))
             R2, inliers = two_view_rotation(cell_pixels(src, cells), cell_pixels(dst, cells),
-                                            cams[i].K, cams[j].K, args.threshold)
-            d = float(np.linalg.norm(cams[i].t))
-            votes = epipolar_votes(cell_pixels(src, cells), cell_pixels(dst, cells), cams[i].K,
-                                   cams[j].K, grid, d, args.threshold)
-            R_true = torch.from_numpy(cams[j].R @ cams[i].R.T)
+                                            cam_i.K, cam_j.K, args.threshold)
+            d = float(np.linalg.norm(cam_i.t))
+            votes = epipolar_votes(cell_pixels(src, cells), cell_pixels(dst, cells), cam_i.K,
+                                   cam_j.K, grid, d, args.threshold)
+            R_true = torch.from_numpy(cam_j.R @ cam_i.R.T)
             errs["epipolar votes"].append(_angle(grid[int(votes.argmax())].double() @ R_true.T))
             mixed = votes + args.vote_weight * (energy - energy.max())
             errs["votes + model"].append(_angle(grid[int(mixed.argmax())].double() @ R_true.T))

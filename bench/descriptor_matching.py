@@ -33,6 +33,7 @@ from relpose_cli.model.descriptors import (
     info_nce,
     match_accuracy,
 )
+from relpose_cli.model.weights import load_model
 from relpose_cli.synthetic.correspondences import correspondences
 from relpose_cli.synthetic.sequences import build_cache, shard_paths, shard_views
 
@@ -63,6 +64,40 @@ def load(cache: Path, split: str, n: int, seed: int, views: int, size: int) -> d
         feats = torch.stack(out)
         torch.save(feats, feats_path)
     return {"seqs": seqs, "feats": feats}
+
+
+def load_pair_bench(cache: Path, head_path: Path):
+    """What the pair benches share: every (images, crop cameras) sequence of a depth cache, the
+    bundled model, the ImageNet backbone and the trained descriptor head (eval mode)."""
+    seqs = []
+    for p in shard_paths(cache):
+        with np.load(p) as z:
+            images = z["images"]
+        for i in range(len(images)):
+            seqs.append((images[i], shard_views(p, i)[1]))
+    head = DescriptorHead()
+    head.load_state_dict(torch.load(head_path))
+    return (seqs, load_model(None), EfficientNetLite0(pretrained=True).eval(), head.eval())
+
+
+def pair_bench_parser(description: str, pairs: int) -> argparse.ArgumentParser:
+    """The options the pair benches share (test cache, head, pairs, grid level, seed, threads)."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--test", type=Path, default=Path("cache/dense_test"))
+    ap.add_argument("--head", type=Path, default=Path("cache/dense_train/descriptor_head.pt"))
+    ap.add_argument("--pairs", type=int, default=pairs)
+    ap.add_argument("--level", type=int, default=1, help="HEALPix level of the scored grid")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    return ap
+
+
+def random_pairs(seqs: list, n: int, rng: np.random.Generator):
+    """n random ordered view pairs: (images (2, 3, S, S) normalised, camera i, camera j)."""
+    for _ in range(n):
+        images, cams = seqs[int(rng.integers(len(seqs)))]
+        i, j = (int(v) for v in rng.choice(len(images), 2, replace=False))
+        yield to_tensor([images[i], images[j]]), cams[i], cams[j]
 
 
 def pair_labels(seq: dict, i: int, j: int, cells: int):

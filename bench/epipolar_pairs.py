@@ -19,49 +19,36 @@ fair but coarse.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from relpose_cli.data.images import to_tensor
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from descriptor_matching import (  # noqa: E402  (what the pair benches share)
+    load_pair_bench,
+    pair_bench_parser,
+    random_pairs,
+)
+
 from relpose_cli.eval.metrics import accuracy_row
 from relpose_cli.geometry.rotations import rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
-from relpose_cli.model.backbone import EfficientNetLite0
-from relpose_cli.model.descriptors import DescriptorHead, hypercolumn
+from relpose_cli.model.descriptors import hypercolumn
 from relpose_cli.model.epipolar import epipolar_energy
-from relpose_cli.model.weights import load_model
-from relpose_cli.synthetic.sequences import shard_paths, shard_views
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--test", type=Path, default=Path("cache/dense_test"))
-    ap.add_argument("--head", type=Path, default=Path("cache/dense_train/descriptor_head.pt"))
-    ap.add_argument("--pairs", type=int, default=150)
-    ap.add_argument("--level", type=int, default=1)
+    ap = pair_bench_parser(__doc__.splitlines()[0], 150)
     ap.add_argument("--weights", default="20", help="comma-separated epipolar weights")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
-    seqs = []
-    for p in shard_paths(args.test):
-        with np.load(p) as z:
-            images = z["images"]
-        for i in range(len(images)):
-            seqs.append((images[i], shard_views(p, i)[1]))
-    model = load_model(None)
-    backbone = EfficientNetLite0(pretrained=True).eval()
-    head = DescriptorHead()
-    head.load_state_dict(torch.load(args.head))
-    head.eval()
+    seqs, model, backbone, head = load_pair_bench(args.test, args.head)
     grid = healpix_grid(args.level).float()
     weights = [float(w) for w in args.weights.split(",")]
     rows: dict[str, list[float]] = {"bundled model": [], "epipolar (trained descriptors)": []}
@@ -69,16 +56,13 @@ def main() -> None:
     baselines = []
     start = time.time()
     with torch.no_grad():
-        for _ in range(args.pairs):
-            images, cams = seqs[int(rng.integers(len(seqs)))]
-            i, j = (int(v) for v in rng.choice(len(images), 2, replace=False))
-            x = to_tensor([images[i], images[j]])
+        for x, cam_i, cam_j in random_pairs(seqs, args.pairs, rng):
             feats = model.encode(x)
             e_model = model.energies(feats[:1], feats[1:], grid)[0]
             desc = head(hypercolumn(backbone, x))
-            focal = float(np.mean([c.fx for c in (cams[i], cams[j])])) * 2 / images.shape[1]
+            focal = float(np.mean([c.fx for c in (cam_i, cam_j)])) * 2 / x.shape[-1]
             e_epi = epipolar_energy(desc[:1], desc[1:], grid, focal)[0]
-            R_true = torch.from_numpy(cams[j].R @ cams[i].R.T).float()
+            R_true = torch.from_numpy(cam_j.R @ cam_i.R.T).float()
             baselines.append(float(rotation_angle(R_true.double())) * 180 / math.pi)
             energies = {"bundled model": e_model, "epipolar (trained descriptors)": e_epi}
             energies.update({f"sum (weight {w:g})": e_model + w * e_epi for w in weights})
