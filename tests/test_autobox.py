@@ -246,3 +246,37 @@ def test_html_shows_photos_with_boxes(photos, weights, tmp_path):
                               str(tmp_path / "v2.html"), "--images-root", str(tmp_path / "no")])
     assert res.exit_code == 2 and "Traceback" not in res.output
     assert not (tmp_path / "v2.html").exists()
+
+
+@pytest.mark.parametrize("category", ["toy_car", "chair"])
+def test_rendered_object_on_a_cluttered_backdrop_gets_its_box(tmp_path, category):
+    """The project's renderer: a procedural object in front of a moving noise backdrop."""
+    from relpose_cli.synthetic.objects import load_object
+    from relpose_cli.synthetic.procedural import procedural_spec
+    from relpose_cli.synthetic.render import Lights
+    from relpose_cli.synthetic.sequences import (
+        Backdrop,
+        frame_camera,
+        mask_box,
+        render_frame,
+        sample_rotations,
+    )
+
+    rng = np.random.default_rng(1)
+    try:
+        obj = load_object(procedural_spec(category, 3))
+        rotations = sample_rotations(rng, 5, "band")
+        lights = Lights.random(rng)
+        backdrop = Backdrop(rng, 320, "noise")
+        paths, truth = [], []
+        for k, R in enumerate(rotations):
+            img, alpha = render_frame(obj, frame_camera(R, 3.0, 320, 0.6), lights,
+                                      backdrop.view(R))
+            truth.append(mask_box(alpha))
+            paths.append(tmp_path / f"{k}.png")
+            Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(paths[-1])
+    except Exception as e:  # noqa: BLE001 - no headless GL on this machine
+        pytest.skip(f"no renderer: {e}")
+    boxes, sources = autobox.auto_boxes(paths)
+    assert sources == ["auto"] * 5
+    assert min(autobox.iou(b, t) for b, t in zip(boxes, truth, strict=True)) >= 0.8
