@@ -29,7 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed set)
 
-from relpose_cli.data.folder import load_crops, load_photo_set  # noqa: E402
+from relpose_cli.data.folder import keypoint_boxes, load_crops, load_photo_set  # noqa: E402
 from relpose_cli.data.images import to_tensor  # noqa: E402
 from relpose_cli.data.sampling import draws  # noqa: E402
 from relpose_cli.inference.colmap_engine import reconstruct  # noqa: E402
@@ -54,9 +54,7 @@ def run_draw(src, idx, model) -> dict:
         images = to_tensor([c.image for c in crops])
         R_gt = np.stack([ps.gt[n].R for n in ps.names])
         t0 = time.perf_counter()
-        whole = all(s == "whole" for s in ps.box_sources)
-        recon = reconstruct(ps.paths, ps.sizes, None if whole else [c.box for c in crops],
-                            ps.orientations)
+        recon = reconstruct(ps.paths, ps.sizes, keypoint_boxes(ps, crops), ps.orientations)
         t1 = time.perf_counter()
         with torch.no_grad():
             learned = estimate_rotations(model, images).rotations.numpy()

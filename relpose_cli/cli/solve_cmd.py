@@ -109,14 +109,13 @@ def _colmap_hybrid(photo_set, crops, model, images, seed: int, focal: float | No
     """`--geometry colmap`: pycolmap on the photos (features inside the crop boxes), its
     cameras kept, the rest placed by the learned energies. Returns the result and the focal to
     write: --focal, else COLMAP's refined shared focal when it registered enough images."""
+    from relpose_cli.data.folder import keypoint_boxes
     from relpose_cli.inference.colmap_engine import reconstruct
     from relpose_cli.inference.pipeline import MIN_REGISTERED, colmap_hybrid_rotations
 
     task = bar.add_task("COLMAP reconstruction", total=None)
-    whole = all(s == "whole" for s in photo_set.box_sources) if photo_set.box_sources else True
-    recon = reconstruct(photo_set.paths, photo_set.sizes,
-                        None if whole else [c.box for c in crops], photo_set.orientations,
-                        seed=seed)
+    recon = reconstruct(photo_set.paths, photo_set.sizes, keypoint_boxes(photo_set, crops),
+                        photo_set.orientations, seed=seed)
     bar.update(task, total=1, completed=1)
     res = colmap_hybrid_rotations(model, images, recon, seed=seed, progress=bar)
     source = "option" if focal is not None else "default"

@@ -325,6 +325,15 @@ def thumbnail(path: str | Path, max_side: int = 128) -> np.ndarray:
     return np.asarray(img)
 
 
+def keypoint_boxes(photo_set: PhotoSet, crops: list[Crop]) -> list[Box | None] | None:
+    """Where feature matching should look: each crop's square box for photos that have an
+    object box, None (the whole photo) for the others; None when no photo has one."""
+    if photo_set.boxes is None or all(b is None for b in photo_set.boxes):
+        return None
+    return [c.box if b is not None else None
+            for c, b in zip(crops, photo_set.boxes, strict=True)]
+
+
 def image_boxes(photo_set: PhotoSet) -> list[tuple[list[float], str]]:
     """Per photo (box [x1, y1, x2, y2] in displayed pixels, source) for cams.json; the whole
     image is [0, 0, W, H]."""

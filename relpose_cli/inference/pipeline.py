@@ -44,6 +44,7 @@ from relpose_cli.inference.solvers.base import (
     ProgressFn,
     camera_confidence,
     joint_score,
+    orthonormalise,
     regauge,
 )
 from relpose_cli.log import logger
@@ -300,11 +301,8 @@ def colmap_hybrid_rotations(
     if new:
         learned = coordinate_ascent(scorer, mst(scorer).rotations, gen).rotations.double()
         keys = sorted(registered)
-        M = sum(learned[k].T @ registered[k] for k in keys)  # argmax_G Σ tr(Gᵀ R_kᵀ C_k)
-        U, _, Vh = torch.linalg.svd(M)
-        G = U @ torch.diag(torch.tensor([1.0, 1.0, float(torch.det(U @ Vh))],
-                                        dtype=U.dtype)) @ Vh
-        init = learned @ G
+        # the rotation G maximising Σ tr(Gᵀ R_kᵀ C_k) is the nearest rotation to Σ R_kᵀ C_k
+        init = learned @ orthonormalise(sum(learned[k].T @ registered[k] for k in keys))
         for k in keys:
             init[k] = registered[k]
         R = coordinate_ascent(scorer, init, gen, free=new,

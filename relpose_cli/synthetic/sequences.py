@@ -309,11 +309,17 @@ def jitter_box(
     return np.array([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
 
 
+def pixel_square(box: np.ndarray) -> tuple[int, int, int]:
+    """The square `box` rounded outward to whole pixels: origin (floor x1, floor y1) and side
+    (ceil of the larger extent from it, at least 1); the crop every crop helper cuts."""
+    x1, y1 = math.floor(box[0]), math.floor(box[1])
+    return x1, y1, max(math.ceil(max(box[2] - x1, box[3] - y1)), 1)
+
+
 def crop_resize(img: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
     """Crop the square `box` (outward-rounded to whole pixels; zero padding outside the image,
     as PIL's crop does) and resize to (size, size)."""
-    x1, y1 = math.floor(box[0]), math.floor(box[1])
-    side = max(math.ceil(max(box[2] - x1, box[3] - y1)), 1)
+    x1, y1, side = pixel_square(box)
     x2, y2 = x1 + side, y1 + side
     h, w = img.shape[:2]
     pad = max(0, -x1, -y1, x2 - w, y2 - h)
@@ -379,11 +385,10 @@ def render_frame(
 def crop_intrinsics(K: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
     """K (3, 3) of a (size, size) crop of the square `box` of a frame with intrinsics K.
 
-    The box is rounded outward to whole pixels as `crop_resize` does (origin floor(x1),
-    floor(y1); side ceil of the larger extent), then scaled to `size`.
+    The box is rounded outward to whole pixels as `crop_resize` cuts it (`pixel_square`), then
+    scaled to `size`.
     """
-    x1, y1 = math.floor(box[0]), math.floor(box[1])
-    side = max(math.ceil(max(box[2] - x1, box[3] - y1)), 1)
+    x1, y1, side = pixel_square(box)
     s = size / side
     out = np.asarray(K, dtype=np.float64).copy()
     out[0, 2] -= x1
@@ -395,8 +400,7 @@ def crop_intrinsics(K: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
 def crop_depth(depth: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
     """The (size, size) depth of the crop `crop_resize` cuts: the frame depth at each crop
     pixel's centre (bilinear on the object, never averaged across its silhouette)."""
-    x1, y1 = math.floor(box[0]), math.floor(box[1])
-    side = max(math.ceil(max(box[2] - x1, box[3] - y1)), 1)
+    x1, y1, side = pixel_square(box)
     centres = (np.arange(size) + 0.5) * side / size
     uu, vv = np.meshgrid(x1 + centres, y1 + centres)
     pix = np.stack([uu.ravel(), vv.ravel()], 1)
