@@ -29,9 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import Image, ImageOps
 
-from relpose_cli.data.images import Box, _to_rgb8, image_info
+from relpose_cli.data.images import UNREADABLE, Box, _to_rgb8, image_info
 from relpose_cli.errors import RelposeError
 from relpose_cli.log import logger
 
@@ -92,8 +92,7 @@ def read_small(path: str | Path, side: int = WORK_SIDE) -> SmallImage:
                 small = ImageOps.exif_transpose(im)
             except Exception:  # a broken EXIF block: keep the stored orientation, like read_image
                 small = im.copy()
-    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError,
-            ValueError) as e:
+    except UNREADABLE as e:
         raise RelposeError(f"cannot read image {path}: not a readable JPEG/PNG ({e})") from None
     small = Image.fromarray(_to_rgb8(small))
     small.thumbnail((side, side), Image.Resampling.BILINEAR)

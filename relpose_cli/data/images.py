@@ -56,6 +56,11 @@ class Crop:
 # Reading
 
 
+# What Pillow raises for a file that is not a readable image (truncated, corrupt, a bomb).
+UNREADABLE = (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError,
+              ValueError)
+
+
 def _open(path: str | Path) -> Image.Image:
     path = Path(path)
     if not path.is_file():
@@ -63,8 +68,7 @@ def _open(path: str | Path) -> Image.Image:
     try:
         im = Image.open(path)
         im.load()
-    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError,
-            ValueError) as e:
+    except UNREADABLE as e:
         raise RelposeError(f"cannot read image {path}: not a readable JPEG/PNG ({e})") from None
     return im
 
@@ -85,8 +89,7 @@ def image_info(path: str | Path) -> tuple[int, int, int]:
         with Image.open(path) as im:
             w, h = im.size
             orient = exif_orientation(im)
-    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError,
-            ValueError) as e:
+    except UNREADABLE as e:
         raise RelposeError(f"cannot read image {path}: not a readable JPEG/PNG ({e})") from None
     if orient in (5, 6, 7, 8):
         w, h = h, w
