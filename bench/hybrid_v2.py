@@ -1,22 +1,28 @@
-"""Bench: hybrid v2 (`--geometry colmap`) against COLMAP alone and the learned model alone.
+"""Bench: hybrid v2 (`relpose solve`'s default geometry) against COLMAP and the learned model.
 
 For each N and draw of a posed photo set (uniform frames, then seeded random draws), on a
-temporary folder of symlinks (with the set's masks/ or bboxes.json when it has them): one pycolmap
-reconstruction (`inference/colmap_engine.py`: one shared camera, features inside the object
-boxes, exhaustive matching, global mapper) gives
-- COLMAP alone: its rotations, the identity for images it did not register (the paper's rule);
-- hybrid v2: its cameras kept where it registered at least MIN_REGISTERED images, the learned
-  energies placing the rest (`pipeline.colmap_hybrid_rotations`);
-and the learned model alone is `estimate_rotations` (geometry off). Acc@15 / Acc@30 over all
-ordered pairs against cameras_gt.json, the registered share, the focal COLMAP refined and the
-seconds of each part.
+temporary folder of symlinks (with the set's masks/ or bboxes.json when it has them):
+- COLMAP incremental / COLMAP global: the plain pycolmap pipeline (`eval/colmap_baseline.py`:
+  whole images, one camera per image, SIFT, exhaustive matching, the incremental or the global
+  mapper); images it does not register get the identity (the paper's rule);
+- geometry only: our reconstruction (`inference/colmap_engine.py`: one shared camera, features
+  on the object only, global mapper), identity for the rest (`--geometry only`);
+- learned alone: `estimate_rotations` (`--geometry off`);
+- hybrid v2: our reconstruction's cameras kept where it registered at least MIN_REGISTERED
+  images, the learned energies placing the rest (`--geometry auto`, the default).
+Acc@15 / Acc@30 over all ordered pairs against cameras_gt.json, the registered shares and the
+seconds. With --reference colmap (sets without cameras, e.g. the CO3D frames), the reference is
+the plain incremental COLMAP pipeline on all frames of the set, and only the frames it registers
+are sampled (nothing is scored when it registers fewer than 3).
 
-    python bench/hybrid_v2.py ../shared/photos/posed/gold_cape --ns 5,10,20 --draws 3
+    python bench/hybrid_v2.py ../shared/photos/posed/gold_cape --ns 3,5,10,20 --draws 3
+    python bench/hybrid_v2.py ../shared/photos/co3d_subset/*/* --reference colmap --ns 3,5,10
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import tempfile
@@ -29,21 +35,51 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed set)
 
-from relpose_cli.data.folder import keypoint_boxes, load_crops, load_photo_set  # noqa: E402
+from relpose_cli.data.folder import (  # noqa: E402
+    keypoint_boxes,
+    keypoint_masks,
+    load_crops,
+    load_photo_set,
+)
 from relpose_cli.data.images import to_tensor  # noqa: E402
 from relpose_cli.data.sampling import draws  # noqa: E402
+from relpose_cli.eval.colmap_baseline import run_colmap, run_colmap_mappers  # noqa: E402
 from relpose_cli.inference.colmap_engine import reconstruct  # noqa: E402
 from relpose_cli.inference.pipeline import (  # noqa: E402
     colmap_hybrid_rotations,
+    colmap_only_rotations,
     estimate_rotations,
     pairwise_accuracy,
 )
 from relpose_cli.model.weights import load_model  # noqa: E402
 
-METHODS = ("COLMAP alone", "learned alone", "hybrid v2")
+METHODS = ("COLMAP incremental", "COLMAP global", "geometry only", "learned alone", "hybrid v2")
+PLAIN = {"COLMAP incremental": "incremental", "COLMAP global": "global"}
+CONVENTION = "opencv world-to-camera: x_cam = R @ X_world + t"
+
+
+def plain_colmap(paths: list[Path], seed: int = 0) -> dict[str, tuple[np.ndarray, float]]:
+    """{mapper: (rotations (identity where unregistered), registered share)} of the plain
+    pipeline, both mappers on one extraction and matching."""
+    with tempfile.TemporaryDirectory(prefix="relpose-plain-") as tmp:
+        images = Path(tmp) / "images"
+        images.mkdir()
+        names = [f"{k:03d}{p.suffix.lower()}" for k, p in enumerate(paths)]
+        for name, p in zip(names, paths, strict=True):
+            (images / name).symlink_to(p.resolve())
+        regs = run_colmap_mappers(images, Path(tmp), names, seed, tuple(PLAIN.values()))
+    out = {}
+    for mapper, reg in regs.items():
+        R = np.tile(np.eye(3), (len(paths), 1, 1))
+        for k, name in enumerate(names):
+            if name in reg:
+                R[k] = reg[name]
+        out[mapper] = (R, sum(n in reg for n in names) / len(names))
+    return out
 
 
 def run_draw(src, idx, model) -> dict:
+    out: dict = {}
     with tempfile.TemporaryDirectory(prefix="relpose-hybrid-v2-") as tmp:
         folder = Path(tmp) / "set"
         _link_set(src, idx, folder, with_masks=(src.root / "masks").is_dir())
@@ -53,58 +89,133 @@ def run_draw(src, idx, model) -> dict:
         crops = load_crops(ps, model.image_size)
         images = to_tensor([c.image for c in crops])
         R_gt = np.stack([ps.gt[n].R for n in ps.names])
+        t = time.perf_counter()
+        plain = plain_colmap(ps.paths)
+        out["s plain"] = time.perf_counter() - t
+        for name, mapper in PLAIN.items():
+            R, share = plain[mapper]
+            out[name], out[f"reg {name}"] = pairwise_accuracy(R, R_gt), share
         t0 = time.perf_counter()
-        recon = reconstruct(ps.paths, ps.sizes, keypoint_boxes(ps, crops), ps.orientations)
+        recon = reconstruct(ps.paths, ps.sizes, keypoint_boxes(ps, crops), ps.orientations,
+                            masks=keypoint_masks(ps))  # as `relpose solve` (no EXIF focal here)
         t1 = time.perf_counter()
         with torch.no_grad():
             learned = estimate_rotations(model, images).rotations.numpy()
             t2 = time.perf_counter()
             hybrid = colmap_hybrid_rotations(model, images, recon).rotations.numpy()
             t3 = time.perf_counter()
-    colmap = np.tile(np.eye(3), (len(idx), 1, 1))
-    for k, R in recon.rotations.items():
-        colmap[k] = R
-    return {"COLMAP alone": pairwise_accuracy(colmap, R_gt),
-            "learned alone": pairwise_accuracy(learned, R_gt),
-            "hybrid v2": pairwise_accuracy(hybrid, R_gt),
-            "registered": len(recon.rotations) / len(idx), "focal": recon.focal,
-            "s_colmap": t1 - t0, "s_learned": t2 - t1, "s_hybrid": t3 - t2}
+    only = colmap_only_rotations(recon, len(idx)).rotations.numpy()
+    out.update({"geometry only": pairwise_accuracy(only, R_gt),
+                "learned alone": pairwise_accuracy(learned, R_gt),
+                "hybrid v2": pairwise_accuracy(hybrid, R_gt),
+                "reg geometry only": len(recon.rotations) / len(idx), "focal": recon.focal,
+                "view-graph focal": recon.calibrated_focal,
+                "s geometry only": t1 - t0, "s learned": t2 - t1, "s hybrid": t3 - t2})
+    return out
+
+
+def colmap_reference(folder: Path, dst: Path) -> Path | None:
+    """dst: the frames of `folder` that plain incremental COLMAP registers from all frames, with
+    their masks and a cameras_gt.json of COLMAP's rotations; None when it registers < 3."""
+    ps = load_photo_set(folder, box="whole")
+    with tempfile.TemporaryDirectory(prefix="relpose-ref-") as tmp:
+        images = Path(tmp) / "images"
+        images.mkdir()
+        names = [f"{k:03d}{p.suffix.lower()}" for k, p in enumerate(ps.paths)]
+        for name, p in zip(names, ps.paths, strict=True):
+            (images / name).symlink_to(p.resolve())
+        reg = run_colmap(images, Path(tmp), names)
+    keep = [k for k, name in enumerate(names) if name in reg]
+    print(f"{folder}: reference COLMAP registers {len(keep)} of {len(names)} frames")
+    if len(keep) < 3:
+        return None
+    (dst / "images").mkdir(parents=True)
+    frames = []
+    for k in keep:
+        p = ps.paths[k]
+        (dst / "images" / p.name).symlink_to(p.resolve())
+        mask = folder / "masks" / f"{p.stem}.png"
+        if mask.is_file():
+            (dst / "masks").mkdir(exist_ok=True)
+            (dst / "masks" / mask.name).symlink_to(mask.resolve())
+        w, h = ps.sizes[k]
+        K = [[float(max(w, h)), 0.0, w / 2], [0.0, float(max(w, h)), h / 2], [0.0, 0.0, 1.0]]
+        frames.append({"file": f"images/{p.name}", "width": w, "height": h, "K": K,
+                       "R": reg[names[k]].tolist(), "t": [0.0, 0.0, 1.0]})
+    (dst / "cameras_gt.json").write_text(json.dumps({"convention": CONVENTION, "frames": frames}))
+    return dst
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("folder", type=Path, help="photo set with images/ and cameras_gt.json")
-    ap.add_argument("--ns", default="5,10,20")
+    ap.add_argument("folders", type=Path, nargs="+",
+                    help="photo sets with images/ and cameras_gt.json (or see --reference)")
+    ap.add_argument("--ns", default="3,5,10,20")
     ap.add_argument("--draws", type=int, default=3, help="random draws besides uniform")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--reference", choices=("gt", "colmap"), default="gt")
+    ap.add_argument("--jsonl", type=Path, help="also append one JSON row per draw here")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    src = load_photo_set(args.folder)
     model = load_model(None)
-    true_f = np.median([g.K[0, 0] for g in (src.gt or {}).values()])
-    print(f"{args.folder.name}: {len(src)} photos, true focal {true_f:.0f} px; load average "
-          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores\n")
-    print("| N | draw | " + " | ".join(f"{m} Acc@15 / 30" for m in METHODS)
-          + " | registered | focal | COLMAP s | learned s | hybrid s (after COLMAP) |")
-    print("|---|---|" + "---|" * (len(METHODS) + 5))
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores\n")
+    print("| set | N | draw | " + " | ".join(f"{m} Acc@15 / 30" for m in METHODS)
+          + " | registered inc / glob / ours | focal | s plain COLMAP / ours / learned / hybrid |")
+    print("|---|---|---|" + "---|" * (len(METHODS) + 3))
     rows = []
-    for n in (int(v) for v in args.ns.split(",")):
-        for label, idx in draws(len(src), n, args.draws, args.seed):
-            r = run_draw(src, idx, model)
-            rows.append((n, r))
-            focal = f"{r['focal']:.0f}" if r["focal"] else "–"
-            print(f"| {n} | {label} | " + " | ".join(
-                f"{100 * r[m][15.0]:.1f} / {100 * r[m][30.0]:.1f}" for m in METHODS)
-                + f" | {r['registered']:.2f} | {focal} | {r['s_colmap']:.1f} | "
-                f"{r['s_learned']:.1f} | {r['s_hybrid']:.1f} |", flush=True)
+    with tempfile.TemporaryDirectory(prefix="relpose-refs-") as refs:
+        for f_idx, folder in enumerate(args.folders):
+            root = folder
+            if args.reference == "colmap":
+                root = colmap_reference(folder, Path(refs) / str(f_idx))
+                if root is None:
+                    continue
+            src = load_photo_set(root)
+            label_set = "/".join(folder.parts[-2:])
+            for n in (int(v) for v in args.ns.split(",")):
+                if n > len(src):
+                    continue
+                for label, idx in draws(len(src), n, args.draws, args.seed):
+                    r = run_draw(src, idx, model)
+                    rows.append((label_set, n, r))
+                    if args.jsonl:
+                        with args.jsonl.open("a") as fh:
+                            fh.write(json.dumps({"set": label_set, "n": n, "draw": label, **{
+                                k: ({str(t): a for t, a in v.items()} if isinstance(v, dict)
+                                    else v) for k, v in r.items()}}) + "\n")
+                    focal = f"{r['focal']:.0f}" if r["focal"] else "–"
+                    print(f"| {label_set} | {n} | {label} | " + " | ".join(
+                        f"{100 * r[m][15.0]:.1f} / {100 * r[m][30.0]:.1f}" for m in METHODS)
+                        + f" | {r['reg COLMAP incremental']:.2f} / {r['reg COLMAP global']:.2f}"
+                        f" / {r['reg geometry only']:.2f} | {focal} | "
+                        f"{r['s plain']:.1f} / "
+                        f"{r['s geometry only']:.1f} / {r['s learned']:.1f} / "
+                        f"{r['s hybrid']:.1f} |", flush=True)
+    summarise(rows)
+
+
+def summarise(rows: list[tuple[str, int, dict]]) -> None:
+    """Mean Acc@30 per set and N, and the two acceptance checks cell by cell."""
     print("\nmean Acc@30 (%) over draws:\n")
-    print("| N | draws | " + " | ".join(METHODS) + " | hybrid − best other |")
-    print("|---|---|" + "---|" * (len(METHODS) + 1))
-    for n in sorted({r[0] for r in rows}):
-        a = {m: np.mean([100 * r[m][30.0] for k, r in rows if k == n]) for m in METHODS}
-        best = max(a["COLMAP alone"], a["learned alone"])
-        print(f"| {n} | {sum(k == n for k, _ in rows)} | "
-              + " | ".join(f"{a[m]:.1f}" for m in METHODS) + f" | {a['hybrid v2'] - best:+.1f} |")
+    print("| set | N | draws | " + " | ".join(METHODS) + " |")
+    print("|---|---|---|" + "---|" * len(METHODS))
+    for key in sorted({(s, n) for s, n, _ in rows}):
+        sel = [r for s, n, r in rows if (s, n) == key]
+        print(f"| {key[0]} | {key[1]} | {len(sel)} | " + " | ".join(
+            f"{np.mean([100 * r[m][30.0] for r in sel]):.1f}" for m in METHODS) + " |")
+    vs_learned = [100 * (r["hybrid v2"][30.0] - r["learned alone"][30.0]) for _, _, r in rows]
+    dense = []  # cells where a plain COLMAP registers >= 80 %: hybrid − that COLMAP
+    for _, _, r in rows:
+        for m in PLAIN:
+            if r[f"reg {m}"] >= 0.8:
+                dense.append(100 * (r["hybrid v2"][30.0] - r[m][30.0]))
+    print(f"\nhybrid v2 − learned alone, Acc@30 points over {len(vs_learned)} cells: "
+          f"min {min(vs_learned):+.1f}, cells below −2: {sum(v < -2 for v in vs_learned)}")
+    if dense:
+        print(f"hybrid v2 − COLMAP where it registers ≥ 80 % ({len(dense)} cell-mappers): "
+              f"min {min(dense):+.1f}, below −2: {sum(v < -2 for v in dense)}")
+    else:
+        print("no cell where plain COLMAP registers ≥ 80 % of the images")
 
 
 if __name__ == "__main__":

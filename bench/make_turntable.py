@@ -1,4 +1,4 @@
-"""Render a photo folder for `bench/solve_end_to_end.py`: a turntable of one validation mesh.
+"""Render a photo folder for the benches: a photo walk around one validation (or test) mesh.
 
 Writes OUT/images/NN.png (full frames), OUT/bboxes.json and OUT/cameras_gt.json (DESIGN.md
 format), the layout `relpose solve` reads. `--every K` keeps every K-th view, so a 5-image set is
@@ -12,17 +12,61 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import math
 from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hybrid import turntable  # noqa: E402  (the benchmark's own turntable renderer)
+from relpose_cli.synthetic.objects import list_objects
 
-from relpose_cli.synthetic.objects import list_objects  # noqa: E402
+
+def turntable(obj, n_views: int, rng: np.random.Generator, frame: int, realism: float):
+    """Full frames (V, F, F, 3) uint8, square object boxes (V, 4), K (V, 3, 3), R (V, 3, 3).
+
+    Cameras orbit the object's +Z axis at one elevation (U(5°, 40°)) with evenly spaced azimuths
+    (random start) and mild roll, like a photo walk around an object on a table.
+    """
+    from relpose_cli.synthetic.objects import load_object
+    from relpose_cli.synthetic.procedural import random_color
+    from relpose_cli.synthetic.render import Lights
+    from relpose_cli.synthetic.sequences import (
+        Degrade,
+        _roll,
+        background,
+        frame_camera,
+        jitter_box,
+        look_at_np,
+        mask_box,
+        render_frame,
+    )
+
+    ro = load_object(obj)
+    lights = Lights.random(rng)
+    style = ["plain", "gradient", "noise"][int(rng.integers(3))]
+    base = random_color(rng, (0.0, 0.5)) * 255
+    degrade = Degrade(rng, realism)
+    distance = rng.uniform(2.0, 4.0)
+    elevation = math.radians(rng.uniform(5, 40))
+    start = rng.uniform(0, 2 * math.pi)
+    up = np.array([0.0, 0.0, 1.0])
+    frames, boxes, Ks, Rs = [], [], [], []
+    for v in range(n_views):
+        az = start + 2 * math.pi * v / n_views
+        d = np.array([math.cos(elevation) * math.cos(az), math.cos(elevation) * math.sin(az),
+                      math.sin(elevation)])  # fmt: skip
+        R = _roll(look_at_np(d, up), math.radians(rng.uniform(-5, 5)))
+        cam = frame_camera(R, distance * rng.uniform(0.95, 1.05), frame, rng.uniform(0.55, 0.8))
+        img, alpha = render_frame(ro, cam, lights, background(rng, frame, style, base))
+        box = mask_box(alpha)
+        if box is None:
+            box = np.array([0, 0, frame, frame], np.float64)
+        frames.append(degrade(img))
+        boxes.append(jitter_box(box, rng))
+        Ks.append(cam.K)
+        Rs.append(R)
+    return np.stack(frames), np.stack(boxes), np.stack(Ks), np.stack(Rs)
 
 
 def main() -> None:
@@ -31,11 +75,12 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=20, help="views rendered around the object")
     ap.add_argument("--every", type=int, default=1, help="keep every K-th view")
     ap.add_argument("--frame", type=int, default=512, help="frame size in pixels")
-    ap.add_argument("--object", type=int, default=0, help="index among the validation meshes")
+    ap.add_argument("--object", type=int, default=0, help="index among the split's meshes")
+    ap.add_argument("--split", choices=("val", "test"), default="val")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    val = [o for o in list_objects()["val"] if o.source != "procedural"]
-    obj = val[args.object % len(val)]
+    meshes = [o for o in list_objects()[args.split] if o.source != "procedural"]
+    obj = meshes[args.object % len(meshes)]
     rng = np.random.default_rng(args.object)
     frames, boxes, Ks, R = turntable(obj, args.views, rng, args.frame, 1.0)
     (args.out / "images").mkdir(parents=True, exist_ok=True)

@@ -1,17 +1,23 @@
-"""Wall time and peak memory of the whole `relpose solve` command (process start, model load,
-images -> cams.json) on photo folders, with two-view geometry on and off.
+"""Wall time of the whole `relpose solve` command beside COLMAP's pipeline and the torch import.
 
-    python bench/solve_end_to_end.py FOLDER [FOLDER ...] [--runs 3] [--weights PATH]
+    python bench/solve_end_to_end.py FOLDER [FOLDER ...] [--n 5,20] [--runs 3] [--weights PATH]
 
-The folders of RESULTS.md are made by bench/make_turntable.py (20 views of validation mesh 0,
-and every 4th of them for N = 5).
+Each folder is a photo set (images/ or images directly, optional masks/, cameras_gt.json). With
+--n, N evenly spaced photos of it are linked into a temporary folder (masks kept). Every row is
+a fresh process, timed from start to exit:
+- `relpose solve` with the default geometry (auto: pycolmap's reconstruction + learned model)
+  and with --geometry off (learned only);
+- COLMAP's pipeline on the same photos (pycolmap: SIFT extraction, exhaustive matching,
+  incremental mapping; whole images, one camera per image), `relpose_cli.eval.colmap_baseline`;
+- the floor: `python -c "import torch"`.
+Ratios are to COLMAP and to the torch import of the same round, so machines of different speed
+compare; the load average is printed with each round.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import resource
+import os
 import statistics
 import subprocess
 import sys
@@ -19,49 +25,104 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 
-def run_once(folder: Path, geometry: str, extra: list[str]) -> tuple[float, float, str]:
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "cams.json"
-        cmd = [
-            sys.executable,
-            "-m",
-            "relpose_cli",
-            "solve",
-            str(folder),
-            "--out",
-            str(out),
-            "--geometry",
-            geometry,
-            *extra,
-        ]
-        t = time.perf_counter()
-        res = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        dt = time.perf_counter() - t
-        acc = next((line.strip() for line in res.stdout.splitlines() if "Acc@15" in line), "")
-        json.loads(out.read_text())
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    return dt, peak_mb, acc
+COLMAP_SCRIPT = """
+import sys, tempfile
+from pathlib import Path
+from relpose_cli.eval.colmap_baseline import run_colmap
+folder = Path(sys.argv[1])
+names = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in ('.jpg', '.jpeg', '.png'))
+with tempfile.TemporaryDirectory() as tmp:
+    reg = run_colmap(folder, Path(tmp), names)
+print(f"registered {len(reg)} of {len(names)}")
+"""
+
+
+def _timed(cmd: list[str]) -> tuple[float, str]:
+    t = time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    dt = time.perf_counter() - t
+    if res.returncode != 0:
+        raise SystemExit(f"failed ({res.returncode}): {' '.join(cmd)}\n{res.stderr[-2000:]}")
+    return dt, res.stdout
+
+
+def _image_dir(folder: Path) -> Path:
+    return folder / "images" if (folder / "images").is_dir() else folder
+
+
+def _subset(folder: Path, n: int | None, dst: Path) -> Path:
+    """folder itself (n None) or dst with n evenly spaced photos (+ masks, ground truth) linked."""
+    if n is None:
+        return folder
+    src = _image_dir(folder)
+    photos = sorted(p for p in src.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    pick = [photos[int(k)] for k in np.linspace(0, len(photos), n, endpoint=False)]
+    (dst / "images").mkdir(parents=True)
+    for p in pick:
+        (dst / "images" / p.name).symlink_to(p.resolve())
+        mask = folder / "masks" / f"{p.stem}.png"
+        if mask.is_file():
+            (dst / "masks").mkdir(exist_ok=True)
+            (dst / "masks" / mask.name).symlink_to(mask.resolve())
+    for extra in ("cameras_gt.json",):
+        if (folder / extra).is_file():
+            (dst / extra).symlink_to((folder / extra).resolve())
+    return dst
+
+
+def _accuracy(stdout: str) -> str:
+    line = next((s.strip() for s in stdout.splitlines() if "Acc@15" in s), "")
+    return line.removeprefix("ground truth: ").removesuffix(" (all ordered pairs)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folders", nargs="+", type=Path)
+    ap.add_argument("--n", default=None, help="comma-separated N: evenly spaced subsets")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--weights", default=None)
     args = ap.parse_args()
     extra = ["--weights", args.weights] if args.weights else []
-    print("| folder | images | geometry | wall s (median) | range s | peak MB | accuracy |")
-    print("|---|---|---|---|---|---|---|")
+    ns = [int(v) for v in args.n.split(",")] if args.n else [None]
+    py = sys.executable
+    print("| set | N | what | wall s (median) | range s | ÷ COLMAP | ÷ import torch | "
+          "load | result |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for folder in args.folders:
-        n = len(list((folder / "images").glob("*"))) if (folder / "images").is_dir() else "?"
-        for geometry in ("off", "auto"):
-            runs = [run_once(folder, geometry, extra) for _ in range(args.runs)]
-            wall = statistics.median(r[0] for r in runs)
-            peak = max(r[1] for r in runs)
-            lo, hi = min(r[0] for r in runs), max(r[0] for r in runs)
-            print(f"| {folder.name} | {n} | {geometry} | {wall:.2f} | {lo:.2f}–{hi:.2f} "
-                  f"| {peak:.0f} | {runs[-1][2]} |")
+        for n in ns:
+            with tempfile.TemporaryDirectory() as tmp:
+                tmp_path = Path(tmp)
+                data = _subset(folder, n, tmp_path / "set")
+                images = _image_dir(data)
+                count = len([p for p in images.iterdir() if p.is_file() or p.is_symlink()])
+                rows: dict[str, list[tuple[float, str]]] = {}
+                loads = []
+                for _ in range(args.runs):  # interleaved, so load drifts hit every row alike
+                    loads.append(os.getloadavg()[0])
+                    rows.setdefault("import torch", []).append(
+                        _timed([py, "-c", "import torch"]))
+                    rows.setdefault("COLMAP pipeline", []).append(
+                        _timed([py, "-c", COLMAP_SCRIPT, str(images)]))
+                    for geometry in ("auto", "off"):
+                        out = tmp_path / "cams.json"
+                        cmd = [py, "-m", "relpose_cli", "solve", str(data), "--out", str(out),
+                               "--geometry", geometry, *extra]
+                        rows.setdefault(f"relpose solve --geometry {geometry}", []).append(
+                            _timed(cmd))
+                med = {k: statistics.median(t for t, _ in v) for k, v in rows.items()}
+                load = f"{min(loads):.1f}–{max(loads):.1f}"
+                for what, runs in rows.items():
+                    times = [t for t, _ in runs]
+                    last = runs[-1][1]
+                    result = (last.strip().splitlines()[-1] if what == "COLMAP pipeline"
+                              else _accuracy(last))
+                    print(f"| {folder.name} | {count} | {what} | {med[what]:.2f} | "
+                          f"{min(times):.2f}–{max(times):.2f} | "
+                          f"{med[what] / med['COLMAP pipeline']:.2f} | "
+                          f"{med[what] / med['import torch']:.2f} | {load} | {result} |",
+                          flush=True)
 
 
 if __name__ == "__main__":

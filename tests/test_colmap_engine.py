@@ -1,4 +1,4 @@
-"""pycolmap as the geometric engine (`--geometry colmap`): reconstruction and hybrid v2."""
+"""pycolmap as the geometric engine (`--geometry auto|only`): reconstruction and hybrid v2."""
 
 import builtins
 import logging
@@ -10,8 +10,16 @@ import pytest
 import torch
 from PIL import Image
 
+from relpose_cli.data.folder import displayed_mask, keypoint_masks, load_photo_set
+from relpose_cli.data.images import mask_box, orient_box
 from relpose_cli.geometry.rotations import random_rotations
-from relpose_cli.inference.colmap_engine import Reconstruction, reconstruct
+from relpose_cli.inference.colmap_engine import (
+    MASK_MARGIN,
+    Reconstruction,
+    _write_masks,
+    grow_mask,
+    reconstruct,
+)
 from relpose_cli.inference.pipeline import (
     MIN_REGISTERED,
     colmap_hybrid_rotations,
@@ -33,26 +41,39 @@ def _relative_errors(R: dict, truth: list[np.ndarray]) -> list[float]:
     return out
 
 
-@pytest.fixture(scope="module")
-def turntable(tmp_path_factory) -> tuple[list[Path], list[np.ndarray]]:
-    """Eight 384-px views, 10° apart, of a shared mesh (skips without ../shared/meshes)."""
+def _mesh_and_renderer():
+    """The test mesh and the GL renderer (skips without ../shared/meshes or headless GL)."""
     from relpose_cli.synthetic.objects import list_objects, load_object
-    from relpose_cli.synthetic.render import Camera, Lights, get_renderer
-    from relpose_cli.synthetic.sequences import look_at_np
+    from relpose_cli.synthetic.render import get_renderer
 
     specs = [o for v in list_objects().values() for o in v if o.name == MESH]
     if not specs:
         pytest.skip(f"{MESH} is not in ../shared/meshes")
     try:
-        obj, renderer = load_object(specs[0]), get_renderer()
+        return load_object(specs[0]), get_renderer()
     except Exception as e:  # noqa: BLE001 - no mesh files or no headless GL here
         pytest.skip(f"cannot render {MESH}: {e}")
+
+
+def _orbit(k: int) -> np.ndarray:
+    """R_cam_from_object of view k: azimuth 10° k, elevation 25°, looking at the centre."""
+    from relpose_cli.synthetic.sequences import look_at_np
+
+    az, el = math.radians(10 * k), math.radians(25)
+    centre = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    return look_at_np(centre, np.array([0.0, 0.0, 1.0]))
+
+
+@pytest.fixture(scope="module")
+def turntable(tmp_path_factory) -> tuple[list[Path], list[np.ndarray]]:
+    """Eight 384-px views, 10° apart, of a shared mesh (skips without ../shared/meshes)."""
+    from relpose_cli.synthetic.render import Camera, Lights
+
+    obj, renderer = _mesh_and_renderer()
     folder = tmp_path_factory.mktemp("turntable")
     paths, Rs = [], []
     for k in range(8):
-        az, el = math.radians(10 * k), math.radians(25)
-        centre = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-        R = look_at_np(centre, np.array([0.0, 0.0, 1.0]))
+        R = _orbit(k)
         cam = Camera(R, np.array([0.0, 0.0, 2.6]), 420, 420, 192, 192, 384, 384)
         rgb, alpha = renderer.render(obj, cam, Lights(np.array([[0.28, 0.19, 0.94]]),
                                                       np.ones((1, 3)), np.full(3, 0.5)))
@@ -63,6 +84,33 @@ def turntable(tmp_path_factory) -> tuple[list[Path], list[np.ndarray]]:
     return paths, Rs
 
 
+@pytest.fixture(scope="module")
+def still_turntable(tmp_path_factory) -> tuple[list[Path], list[np.ndarray], list[np.ndarray]]:
+    """The mesh turning on a turntable: eight 384-px views, 10° apart, in front of one still
+    textured wall (the project's procedural labels), lit from the still camera -> paths,
+    alpha masks, truth R (camera in the object frame)."""
+    from relpose_cli.synthetic.procedural import tex_label
+    from relpose_cli.synthetic.render import Camera, Lights
+
+    obj, renderer = _mesh_and_renderer()
+    rng = np.random.default_rng(0)
+    wall = np.concatenate([np.concatenate([tex_label(rng, 96) for _ in range(4)], 1)
+                           for _ in range(4)], 0).astype(np.float32)
+    folder = tmp_path_factory.mktemp("still_turntable")
+    paths, masks, Rs = [], [], []
+    for k in range(8):
+        R = _orbit(k)
+        cam = Camera(R, np.array([0.0, 0.0, 2.6]), 420, 420, 192, 192, 384, 384)
+        lights = Lights(np.array([[0.3, -0.6, -0.74]]) @ R, np.ones((1, 3)), np.full(3, 0.4))
+        rgb, alpha = renderer.render(obj, cam, lights)
+        img = rgb + wall * (1 - alpha[..., None])
+        paths.append(folder / f"{k}.png")
+        Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(paths[-1])
+        masks.append(alpha)
+        Rs.append(R)
+    return paths, masks, Rs
+
+
 def test_reconstruction_of_rendered_views_matches_the_truth(turntable):
     paths, truth = turntable
     rec = reconstruct(paths, [(384, 384)] * len(paths))
@@ -70,6 +118,25 @@ def test_reconstruction_of_rendered_views_matches_the_truth(turntable):
     errors = _relative_errors(rec.rotations, truth)
     assert max(errors) < 2.0
     assert rec.focal == pytest.approx(420, rel=0.1)  # one shared camera, focal refined
+
+
+def _angle(M: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(M) - 1) / 2, -1, 1)))
+
+
+def test_masks_follow_the_turning_object_not_the_still_background(still_turntable):
+    paths, masks, truth = still_turntable
+    sizes = [(384, 384)] * len(paths)
+    rec = reconstruct(paths, sizes, masks=masks)
+    assert len(rec.rotations) >= 6
+    assert max(_relative_errors(rec.rotations, truth)) < 4.0  # ~2.6° measured
+    # without masks the still wall outvotes the object: what registers turns < 5° where the
+    # object turned up to 70° (or nothing registers, as with some seeds)
+    room = reconstruct(paths, sizes)
+    keys = sorted(room.rotations)
+    turned = [_angle(room.rotations[b] @ room.rotations[a].T) for a in keys for b in keys
+              if a < b]
+    assert max(turned, default=0.0) < 10.0
 
 
 def test_missing_pycolmap_is_one_warning_and_no_cameras(monkeypatch, caplog, tmp_path):
@@ -105,6 +172,105 @@ def test_failing_reconstruction_is_one_warning_and_no_cameras(monkeypatch, caplo
     assert len(warnings) == 1 and "database is locked" in warnings[0].getMessage()
 
 
+def _disc_grown(fg: np.ndarray, radius: float) -> np.ndarray:
+    """Brute-force disc dilation (radius in pixels) of a small bool mask, for checking."""
+    ys, xs = np.nonzero(fg)
+    yy, xx = np.mgrid[0:fg.shape[0], 0:fg.shape[1]]
+    d2 = (yy[..., None] - ys) ** 2 + (xx[..., None] - xs) ** 2
+    return (d2 <= radius**2).any(-1)
+
+
+def test_grow_mask_is_a_disc_of_the_margin():
+    m = np.zeros((50, 40), np.float32)
+    m[20:30, 15:22] = 1.0
+    m[0, 0] = 0.3  # below the 0.4 threshold: not the object
+    grown = grow_mask(m, 0.1)  # 5 px on the 50-px long side
+    assert np.array_equal(grown, _disc_grown(m > 0.4, 5.0))
+    assert np.array_equal(grow_mask(m, 0.0), m > 0.4)
+    shrunk = grow_mask(m, -0.04)  # 2 px: the 10 x 7 block keeps its 6 x 3 core
+    assert shrunk.sum() == 18 and shrunk[22:28, 17:20].all()
+    assert np.array_equal(grow_mask(m, -0.06), m > 0.4)  # a 4 x 1 core is too thin: as given
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_displayed_mask_turns_with_the_photo(orientation):
+    stored = np.zeros((40, 60), np.float32)  # drawn on the stored pixels (60 x 40)
+    stored[5:15, 10:30] = 1.0
+    size = (40, 60) if orientation in (5, 6, 7, 8) else (60, 40)
+    shown = displayed_mask(stored, size, orientation)
+    assert shown.shape == (size[1], size[0])
+    if orientation in (5, 6, 7, 8):  # a stored-size mask turns with the photo, as its box does
+        assert mask_box(shown) == orient_box(mask_box(stored), orientation, 60, 40)
+    else:  # stored and displayed sizes agree: taken as drawn on the displayed photo, as boxes
+        assert np.array_equal(shown, stored)
+    scaled = displayed_mask(np.kron(shown, np.ones((2, 2), np.float32)), size, orientation)
+    assert np.abs(scaled - shown).max() < 0.51  # a 2x mask, resized back
+
+
+def test_given_masks_become_the_colmap_mask_files(tmp_path):
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    obj = np.zeros((40, 60), np.uint8)
+    obj[10:20, 30:40] = 255
+    stored = tmp_path / "stored.png"  # photo 2 is EXIF-rotated; its mask is in stored pixels
+    Image.fromarray(obj).save(stored)
+    names, sizes = ["0.png", "1.png", "2.png", "3.png"], [(60, 40)] * 3 + [(40, 60)]
+    boxes = [(0, 0, 30, 20), (5, 6, 25, 30), None, None]
+    given = [obj, None, None, stored]
+    assert _write_masks(masks, names, sizes, boxes, given, [1, 1, 1, 6], margin=0.05)
+
+    def written(k: int) -> np.ndarray:
+        return np.asarray(Image.open(masks / f"{names[k]}.png")) > 0
+
+    assert np.array_equal(written(0), _disc_grown(obj > 0, 3.0))  # grown by 5% of 60 px
+    box = np.zeros((40, 60), bool)
+    box[6:30, 5:25] = True
+    assert np.array_equal(written(1), box)  # no mask: its box
+    assert written(2).all()  # neither: the whole image
+    turned = displayed_mask(stored, (40, 60), 6) > 0.4
+    assert np.array_equal(written(3), _disc_grown(turned, 3.0))
+    assert not _write_masks(masks, names, sizes, None, [None] * 4)
+
+
+def test_reconstruct_hands_colmap_the_masks(monkeypatch, tmp_path):
+    pycolmap = pytest.importorskip("pycolmap")
+    seen = {}
+
+    def capture(db, images, image_names, reader_options, **kwargs):
+        folder = Path(reader_options.mask_path)
+        seen.update({n: np.asarray(Image.open(folder / f"{n}.png")) > 0 for n in image_names})
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(pycolmap, "extract_features", capture)
+    paths = []
+    for k in range(2):
+        paths.append(tmp_path / f"{k}.png")
+        Image.fromarray(np.zeros((50, 50, 3), np.uint8)).save(paths[-1])
+    obj = np.zeros((50, 50), bool)
+    obj[20:30, 20:30] = True
+    rec = reconstruct(paths, [(50, 50)] * 2, [None, (0, 0, 10, 10)], masks=[obj, None])
+    assert rec.rotations == {}
+    assert np.array_equal(seen["000.png"], grow_mask(obj, MASK_MARGIN))
+    assert seen["001.png"].sum() == 100  # the box
+
+
+def test_photo_set_keeps_its_mask_files(tmp_path):
+    d = tmp_path / "set"
+    (d / "images").mkdir(parents=True)
+    (d / "masks").mkdir()
+    for k in range(2):
+        Image.fromarray(np.full((40, 60, 3), 40 * k, np.uint8)).save(d / "images" / f"{k}.png")
+        m = np.zeros((40, 60), np.uint8)
+        m[10:20, 5:30] = 255
+        Image.fromarray(m).save(d / "masks" / f"{k}.png")
+    ps = load_photo_set(d)
+    assert ps.mask_paths == [d / "masks" / "0.png", d / "masks" / "1.png"]
+    assert keypoint_masks(ps) == ps.mask_paths
+    (d / "bboxes.json").write_text("[[0, 0, 10, 10], [0, 0, 10, 10]]")  # boxes win over masks
+    ps = load_photo_set(d)
+    assert ps.mask_paths == [] and keypoint_masks(ps) is None
+
+
 @pytest.fixture(scope="module")
 def model_and_images():
     g = torch.Generator().manual_seed(0)
@@ -137,7 +303,7 @@ def test_registered_cameras_are_kept(model_and_images, registered):
     assert res.settings["colmap_used"] and res.settings["colmap_registered"] == registered
 
 
-def test_solve_cli_geometry_colmap(tmp_path):
+def test_solve_cli_default_geometry_runs_pycolmap(tmp_path):
     import json
 
     from typer.testing import CliRunner
@@ -150,11 +316,12 @@ def test_solve_cli_geometry_colmap(tmp_path):
     out = tmp_path / "cams.json"
     runner = CliRunner()
     res = runner.invoke(app, ["solve", str(folder), "--out", str(out), "--weights", str(weights),
-                              "--geometry", "colmap", "-q"])
+                              "-q"])
     assert res.exit_code == 0, res.output
     solver = json.loads(out.read_text())["solver"]
-    assert solver["geometry"] == "colmap" and solver["focal_source"] in ("colmap", "default")
+    assert solver["geometry"] == "auto" and solver["focal_source"] in ("colmap", "default")
+    assert "colmap_registered" in solver
     bad = runner.invoke(app, ["solve", str(folder), "--out", str(tmp_path / "x.json"),
-                              "--weights", str(weights), "--geometry", "colmap",
+                              "--weights", str(weights), "--geometry", "only",
                               "--register", str(out)])
     assert bad.exit_code == 2 and "cannot be combined" in bad.output

@@ -16,6 +16,7 @@ from relpose_cli.errors import RelposeError
 from relpose_cli.inference.solvers import METHODS
 
 GEOMETRY_CROP = 32  # crop size under --geometry only (no network looks at the crops)
+GEOMETRY_MODES = ("auto", "off", "only")
 
 
 def _check_parent(path: Path | None, what: str) -> None:
@@ -30,14 +31,7 @@ def _check_parent(path: Path | None, what: str) -> None:
 
 
 def _validate(method: str, iterations: int | None, samples: int | None, distance: float,
-              focal: float | None, grid_level: int, coarse_level: int | None,
-              geometry: str = "off", geometry_weight: float = 1.0) -> None:
-    from relpose_cli.inference.geometry import check_mode
-
-    if geometry != "colmap":
-        check_mode(geometry)
-    if not (geometry_weight >= 0 and math.isfinite(geometry_weight)):
-        raise RelposeError(f"--geometry-weight must be non-negative, got {geometry_weight}")
+              focal: float | None, grid_level: int, coarse_level: int | None) -> None:
     if method not in METHODS:
         raise RelposeError(f"unknown --method {method!r}; choose one of {', '.join(METHODS)}")
     if iterations is not None and iterations < 1:
@@ -54,78 +48,57 @@ def _validate(method: str, iterations: int | None, samples: int | None, distance
         raise RelposeError(f"--coarse-level must be 0..{grid_level}, got {coarse_level}")
 
 
-def _exif_focal(path: Path, width: int, height: int) -> float | None:
-    """Focal length in pixels from the photo's EXIF 35 mm equivalent, else None."""
-    from PIL import Image
+def known_focal(photo_set, focal: float | None) -> tuple[np.ndarray | None, str]:
+    """Per-photo focal (pixels) known before any geometry, and its source: --focal ("option"),
+    else EXIF 35 mm equivalents when every photo has one ("exif"), else (None, "default")."""
+    from relpose_cli.data.images import exif_focal
 
-    from relpose_cli.inference.geometry import focal_from_exif
-
-    try:
-        with Image.open(path) as im:
-            exif = im.getexif()
-            tags = dict(exif)
-            tags.update(exif.get_ifd(0x8769))  # the Exif IFD holds FocalLengthIn35mmFilm
-    except Exception:  # unreadable or malformed EXIF: fall back to the default field of view
-        return None
-    return focal_from_exif(tags, width, height)
-
-
-def _intrinsics(photo_set, crops, focal: float | None) -> tuple[list[np.ndarray], list[str]]:
-    """Per-image K (3, 3) for the two-view geometry, and where each focal came from.
-
-    --focal if given, else the EXIF 35 mm-equivalent focal, else the default field of view
-    (relpose_cli.geometry.cameras.DEFAULT_FOV_DEG across the long side); principal point at the
-    image centre. Sizes are those of the displayed (EXIF-rotated) photos.
-    """
-    from relpose_cli.inference.geometry import default_intrinsics
-
-    Ks, sources = [], []
-    for path, crop in zip(photo_set.paths, crops, strict=True):
-        f, source = focal, "option"
-        if f is None:
-            f, source = _exif_focal(path, crop.width, crop.height), "exif"
-        if f is None:
-            source = "default"
-        Ks.append(default_intrinsics(crop.width, crop.height, f))
-        sources.append(source)
-    return Ks, sources
+    n = len(photo_set)
+    if focal is not None:
+        return np.full(n, float(focal)), "option"
+    exif = [exif_focal(p, w, h) for p, (w, h) in zip(photo_set.paths, photo_set.sizes,
+                                                     strict=True)]
+    if all(f is not None for f in exif):
+        return np.asarray(exif, dtype=np.float64), "exif"
+    return None, "default"
 
 
-def _geometry_factors(photo_set, crops, focal: float | None, bar) -> tuple[dict, dict]:
-    """Two-view factors from the full photos, the square crop boxes and per-image Ks.
-
-    Returns the factors and a summary for the solver settings (focal sources).
-    """
-    from relpose_cli.data.images import read_image
-    from relpose_cli.inference.pipeline import estimate_geometry_factors
-
-    Ks, sources = _intrinsics(photo_set, crops, focal)
-    full = [read_image(p) for p in photo_set.paths]
-    factors = estimate_geometry_factors(full, [c.box for c in crops], Ks, progress=bar)
-    return factors, {s: sources.count(s) for s in sorted(set(sources))}
-
-
-def _colmap_hybrid(photo_set, crops, model, images, seed: int, focal: float | None, bar):
-    """`--geometry colmap`: pycolmap on the photos (features inside the crop boxes), its
-    cameras kept, the rest placed by the learned energies. Returns the result and the focal to
-    write: --focal, else COLMAP's refined shared focal when it registered enough images."""
-    from relpose_cli.data.folder import keypoint_boxes
+def _reconstruction(photo_set, crops, prior: np.ndarray | None, seed: int, bar):
+    """pycolmap's reconstruction of the photos: keypoints inside the object boxes (on the masks
+    when the background stands still), the shared camera started at a known focal."""
+    from relpose_cli.data.folder import keypoint_boxes, keypoint_masks
     from relpose_cli.inference.colmap_engine import reconstruct
-    from relpose_cli.inference.pipeline import MIN_REGISTERED, colmap_hybrid_rotations
 
     task = bar.add_task("COLMAP reconstruction", total=None)
+    start = None  # one shared camera takes one focal: a known one when the photos agree on it
+    if prior is not None and np.ptp(prior) <= 0.01 * np.median(prior):
+        start = float(np.median(prior))
     recon = reconstruct(photo_set.paths, photo_set.sizes, keypoint_boxes(photo_set, crops),
-                        photo_set.orientations, seed=seed)
+                        photo_set.orientations, seed=seed, masks=keypoint_masks(photo_set),
+                        focal=start)
     bar.update(task, total=1, completed=1)
-    res = colmap_hybrid_rotations(model, images, recon, seed=seed, progress=bar)
-    source = "option" if focal is not None else "default"
+    return recon
+
+
+def _final_focal(photo_set, recon, prior: np.ndarray | None, source: str
+                 ) -> tuple[np.ndarray | None, str]:
+    """The focal to write: a known one (--focal, EXIF), else COLMAP's shared focal (refined by
+    the mapper when it registered enough images, else the view graph's self-calibration) when
+    it is plausible, else None (the default field of view)."""
+    from relpose_cli.inference.pipeline import MIN_REGISTERED
+
+    if prior is not None or recon is None:
+        return prior, source
     longest = max(max(size) for size in photo_set.sizes)
-    # a 3-view model can converge on any focal: keep fields of view between ~10° and ~100°
-    plausible = recon.focal is not None and 0.4 * longest <= recon.focal <= 6 * longest
-    if focal is None and len(recon.rotations) >= MIN_REGISTERED and plausible:
-        focal, source = recon.focal, "colmap"
-    res.settings["focal_source"] = source
-    return res, focal
+
+    def plausible(f: float | None) -> bool:  # fields of view between ~10° and ~100°
+        return f is not None and 0.4 * longest <= f <= 6 * longest
+
+    if len(recon.rotations) >= MIN_REGISTERED and plausible(recon.focal):
+        return np.full(len(photo_set), float(recon.focal)), "colmap"
+    if plausible(recon.calibrated_focal):
+        return np.full(len(photo_set), float(recon.calibrated_focal)), "colmap"
+    return None, "default"
 
 
 def _gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
@@ -141,7 +114,8 @@ def _gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
     return pairwise_accuracy(R[keep], R_gt)
 
 
-def _report(cams, acc: dict[float, float] | None) -> None:
+def _report(cams, acc: dict[float, float] | None, focal_source: str) -> None:
+    from relpose_cli.geometry.cameras import DEFAULT_FOV_DEG
     from relpose_cli.geometry.rotations import euler_yaw_pitch_roll
 
     ypr = np.degrees(euler_yaw_pitch_roll(torch.as_tensor(cams.R)).numpy())
@@ -153,6 +127,11 @@ def _report(cams, acc: dict[float, float] | None) -> None:
         table.add_row(str(k), name, f"{y:.1f}", f"{p:.1f}", f"{r:.1f}",
                       f"{cams.confidence[k]:.2f}")
     console.print(table)
+    f = np.unique(np.round(cams.focal, 1))
+    shown = f"{f[0]:.1f} px" if len(f) == 1 else f"{f.min():.1f}–{f.max():.1f} px"
+    sources = {"option": "--focal", "exif": "EXIF", "colmap": "COLMAP self-calibration",
+               "default": f"default {DEFAULT_FOV_DEG:g}° field of view"}
+    console.print(f"focal: {shown} ({sources[focal_source]})", highlight=False)
     if acc is not None:
         console.print(
             f"ground truth: Acc@15 {100 * acc[15.0]:.1f}%  Acc@30 {100 * acc[30.0]:.1f}% "
@@ -185,7 +164,8 @@ def command(
         float, typer.Option(help="Camera distance to the object: t = (0, 0, d).")
     ] = 1.0,
     focal: Annotated[
-        float | None, typer.Option(help="Focal length in pixels (default: a standard FOV).")
+        float | None, typer.Option(help="Focal length in pixels (default: EXIF, else COLMAP's "
+                                   "self-calibration, else a 60° field of view).")
     ] = None,
     bboxes: Annotated[Path | None, typer.Option(help="bboxes.json with object boxes.")] = None,
     masks: Annotated[Path | None, typer.Option(help="Folder of <stem>.png object masks.")] = None,
@@ -216,15 +196,12 @@ def command(
     ] = None,
     geometry: Annotated[
         str,
-        typer.Option(help="Two-view SIFT geometry: auto = added to the learned energies where a "
-                     "pair has a trustworthy estimate, then refined; off = learned only; "
-                     "only = geometry alone (no model); colmap = pycolmap's reconstruction of "
-                     "the photos, its cameras kept, the learned energies placing the rest "
-                     "(experimental)."),
+        typer.Option(help="auto = pycolmap's reconstruction of the photos (features inside the "
+                     "object boxes or masks): the cameras it registers are kept and the learned "
+                     "energies place the rest (learned only where it registers fewer than 3); "
+                     "off = learned only; only = the reconstruction alone (no model; images it "
+                     "leaves out keep the identity)."),
     ] = "auto",
-    geometry_weight: Annotated[
-        float, typer.Option(help="Weight λ of the geometric factors (--geometry auto / only).")
-    ] = 1.0,  # = geometry.DEFAULT_WEIGHT (a literal: importing it at startup pulls cv2; tested)
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
     """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""
@@ -233,13 +210,21 @@ def command(
     from relpose_cli.data.images import to_tensor
     from relpose_cli.export.json_io import read_cameras, write_cameras
     from relpose_cli.geometry.cameras import Cameras
-    from relpose_cli.inference.pipeline import estimate_rotations, register_rotations
+    from relpose_cli.inference.pipeline import (
+        colmap_hybrid_rotations,
+        colmap_only_rotations,
+        estimate_rotations,
+        register_rotations,
+    )
     from relpose_cli.model.weights import load_model, model_id
 
-    _validate(method, iterations, samples, distance, focal, grid_level, coarse_level, geometry,
-              geometry_weight)
-    if register is not None and geometry in ("only", "colmap"):
-        raise RelposeError(f"--geometry {geometry} cannot be combined with --register")
+    _validate(method, iterations, samples, distance, focal, grid_level, coarse_level)
+    geometry = {"colmap": "auto"}.get(geometry, geometry)  # the name it had while experimental
+    if geometry not in GEOMETRY_MODES:
+        raise RelposeError(f"--geometry must be one of {', '.join(GEOMETRY_MODES)}, "
+                           f"got {geometry!r}")
+    if register is not None and geometry == "only":
+        raise RelposeError("--geometry only cannot be combined with --register")
     box = check_mode(box)
     _check_parent(out, "output")
     _check_parent(save_boxes, "box file")
@@ -255,24 +240,22 @@ def command(
     images = to_tensor([c.image for c in crops])
     widths = [c.width for c in crops]
     heights = [c.height for c in crops]
-    table_opts = {"level": grid_level}
+    solve_opts = {"method": method, "seed": seed, "iterations": iterations, "samples": samples,
+                  "faithful": faithful, "level": grid_level}
     if coarse_level is not None:
-        table_opts["coarse_level"] = None if coarse_level == grid_level else coarse_level
+        solve_opts["coarse_level"] = None if coarse_level == grid_level else coarse_level
+    prior, focal_source = known_focal(photo_set, focal)
 
     with progress(quiet) as bar:
-        if old is None and geometry == "colmap":
-            res, focal = _colmap_hybrid(photo_set, crops, model, images, seed, focal, bar)
+        recon = None
+        if old is None and geometry != "off":
+            recon = _reconstruction(photo_set, crops, prior, seed, bar)
+        if geometry == "only":
+            res = colmap_only_rotations(recon, len(photo_set))
+        elif old is None and recon is not None:
+            res = colmap_hybrid_rotations(model, images, recon, progress=bar, **solve_opts)
         elif old is None:
-            factors, focal_sources = {}, {}
-            if geometry != "off":
-                factors, focal_sources = _geometry_factors(photo_set, crops, focal, bar)
-            res = estimate_rotations(
-                model, images, method=method, seed=seed, iterations=iterations, samples=samples,
-                faithful=faithful, progress=bar, factors=factors, geometry=geometry,
-                geometry_weight=geometry_weight, **table_opts,
-            )
-            if geometry != "off":
-                res.settings["geometry_focal"] = focal_sources
+            res = estimate_rotations(model, images, progress=bar, **solve_opts)
         else:
             index = {n: k for k, n in enumerate(photo_set.names)}
             missing = [n for n in old.names if n not in index]
@@ -286,9 +269,11 @@ def command(
                 samples=2000 if samples is None else samples, progress=bar,
             )
             res.settings["geometry"] = "off"  # registration uses the learned energies only
+    focal_px, focal_source = _final_focal(photo_set, recon, prior, focal_source)
+    res.settings["focal_source"] = focal_source
     meta = {"model": model_id(model) if model is not None else None, "solver": res.settings}
     cams = Cameras.object_facing(
-        photo_set.names, res.rotations, widths, heights, distance=distance, focal=focal,
+        photo_set.names, res.rotations, widths, heights, distance=distance, focal=focal_px,
         confidence=res.confidence, meta=meta,
     )
     if old is not None:  # old cameras keep everything they had, not only their rotations
@@ -310,5 +295,5 @@ def command(
 
         write_ply(cams, ply)
     if not quiet:
-        _report(cams, _gt_accuracy(photo_set, cams.R))
+        _report(cams, _gt_accuracy(photo_set, cams.R), focal_source)
         console.print(f"wrote {out}", highlight=False)

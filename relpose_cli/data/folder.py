@@ -62,7 +62,9 @@ class PhotoSet:
     """The photos of one object. boxes[i]: object box in displayed pixels, or None (whole image).
 
     sizes[i] = (width, height) of the displayed photo; orientations[i] = its EXIF orientation;
-    box_sources[i] = where boxes[i] came from: "bboxes", "masks", "auto" or "whole".
+    box_sources[i] = where boxes[i] came from: "bboxes", "masks", "auto" or "whole";
+    mask_paths[i] = the object mask file of photo i when its box came from a mask (else None;
+    empty when no masks were read), kept so feature matching can stay on the object itself.
     """
 
     root: Path
@@ -73,6 +75,7 @@ class PhotoSet:
     sizes: list[tuple[int, int]] = field(default_factory=list)
     orientations: list[int] = field(default_factory=list)
     box_sources: list[str] = field(default_factory=list)
+    mask_paths: list[Path | None] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -168,34 +171,91 @@ def _read_bboxes(path: Path, names: list[str]) -> list[Any]:
     raise RelposeError(f"{path.name} must be a JSON object {{name: [x1, y1, x2, y2]}} or a list")
 
 
-def _mask_boxes(folder: Path, names: list[str], sizes, orients) -> list[Box]:
+def _mask_files(folder: Path, names: list[str]) -> list[Path]:
+    """The <stem>.png mask of every image in `folder` (RelposeError when one is missing)."""
     if not folder.is_dir():
         raise RelposeError(f"mask folder not found: {folder}")
     stems = [Path(n).stem for n in names]
     if len(set(stems)) != len(stems):
         raise RelposeError("two images share a file stem, so their masks cannot be told apart")
-    boxes = []
-    for name, stem, (w, h), orient in zip(names, stems, sizes, orients, strict=True):
+    files = []
+    for name, stem in zip(names, stems, strict=True):
         cands = [p for p in folder.glob(stem + ".*") if p.suffix.lower() == ".png"]
         if not cands:
             raise RelposeError(f"no mask for {name} in {folder} (expected {stem}.png)")
-        mask = read_mask(cands[0])
+        files.append(cands[0])
+    return files
+
+
+def _mask_frame(mask_size: tuple[int, int], size: tuple[int, int], orient: int,
+                what: str, name: str) -> str:
+    """How a (mw, mh) mask maps onto a displayed (w, h) photo: "displayed" (as is), "stored"
+    (drawn on the stored pixels of an EXIF-rotated photo) or "scaled" (same aspect ratio)."""
+    (mw, mh), (w, h) = mask_size, size
+    if (mw, mh) == (w, h):
+        return "displayed"
+    if orient != 1 and (mw, mh) == _raw_size(w, h, orient):
+        return "stored"
+    if abs(mw / mh - w / h) < 0.01:
+        return "scaled"
+    raise RelposeError(f"mask {what} is {mw}x{mh} but {name} is {w}x{h}")
+
+
+def _mask_boxes(folder: Path, names: list[str], sizes, orients,
+                files: list[Path] | None = None) -> list[Box]:
+    if files is None:
+        files = _mask_files(folder, names)
+    boxes = []
+    for name, mpath, (w, h), orient in zip(names, files, sizes, orients, strict=True):
+        mask = read_mask(mpath)
         mh, mw = mask.shape
         box = mask_box(mask)
         if box is None:
-            raise RelposeError(f"mask {cands[0]} is empty (no pixel above 0.4 of full scale)")
-        rw, rh = _raw_size(w, h, orient)
-        if (mw, mh) == (w, h):
-            pass
-        elif orient != 1 and (mw, mh) == (rw, rh):
+            raise RelposeError(f"mask {mpath} is empty (no pixel above 0.4 of full scale)")
+        frame = _mask_frame((mw, mh), (w, h), orient, mpath.name, name)
+        if frame == "stored":
+            rw, rh = _raw_size(w, h, orient)
             box = orient_box(box, orient, rw, rh)  # mask drawn on the stored pixels
-        elif abs(mw / mh - w / h) < 0.01:
+        elif frame == "scaled":
             s = w / mw
             box = (box[0] * s, box[1] * s, box[2] * s, box[3] * s)  # a scaled mask
-        else:
-            raise RelposeError(f"mask {cands[0].name} is {mw}x{mh} but {name} is {w}x{h}")
         boxes.append(check_box(box, w, h, name))
     return boxes
+
+
+# Pillow's transpose for each EXIF orientation, as `ImageOps.exif_transpose` applies it.
+_EXIF_TRANSPOSE = {
+    2: Image.Transpose.FLIP_LEFT_RIGHT, 3: Image.Transpose.ROTATE_180,
+    4: Image.Transpose.FLIP_TOP_BOTTOM, 5: Image.Transpose.TRANSPOSE,
+    6: Image.Transpose.ROTATE_270, 7: Image.Transpose.TRANSVERSE, 8: Image.Transpose.ROTATE_90,
+}
+
+
+def displayed_mask(mask: str | Path | np.ndarray, size: tuple[int, int], orientation: int = 1,
+                   name: str = "image") -> np.ndarray:
+    """An object mask (a PNG path, or an (h, w) array: bool, uint8 0-255 or float in [0, 1]) as
+    a (H, W) float32 array in [0, 1] over the displayed (W, H) = `size` photo.
+
+    It is read the way `load_photo_set` reads mask boxes: as is when it has the displayed size,
+    rotated with the photo when it has the stored size of an EXIF-rotated photo, resized
+    (bilinear) when it only shares the aspect ratio. Raises RelposeError for any other size or
+    an unreadable file.
+    """
+    if isinstance(mask, str | Path):
+        what, a = Path(mask).name, read_mask(mask).astype(np.float32)
+    else:
+        raw = np.asarray(mask)
+        what, a = "array", raw.astype(np.float32) / (255.0 if raw.dtype == np.uint8 else 1.0)
+    if a.ndim != 2 or min(a.shape) < 1:
+        raise RelposeError(f"mask {what} for {name} must be one (H, W) channel, got {a.shape}")
+    w, h = size
+    frame = _mask_frame((a.shape[1], a.shape[0]), (w, h), orientation, what, name)
+    if frame == "displayed":
+        return a
+    im = Image.fromarray(np.ascontiguousarray(a, dtype=np.float32))  # mode "F"
+    if frame == "stored":
+        return np.asarray(im.transpose(_EXIF_TRANSPOSE[orientation]), dtype=np.float32)
+    return np.asarray(im.resize((w, h), Image.Resampling.BILINEAR), dtype=np.float32)
 
 
 def _as_matrix(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -283,6 +343,7 @@ def load_photo_set(
             masks = root / MASK_DIR
     box = check_box_mode(box)
     boxes: list[Box | None] | None = None
+    mask_paths: list[Path | None] = []
     sources = ["whole"] * len(paths)
     if bboxes is not None:
         bpath = Path(bboxes)
@@ -292,7 +353,8 @@ def load_photo_set(
         logger.info("boxes from %s", bpath)
         sources = ["bboxes"] * len(paths)
     elif masks is not None:
-        boxes = _mask_boxes(Path(masks), names, sizes, orients)
+        mask_paths = _mask_files(Path(masks), names)
+        boxes = _mask_boxes(Path(masks), names, sizes, orients, mask_paths)
         logger.info("boxes from masks in %s", masks)
         sources = ["masks"] * len(paths)
     elif box == "auto":
@@ -304,7 +366,7 @@ def load_photo_set(
     gt_path = root / GT_FILE
     gt = read_gt(gt_path, names) if gt_path.is_file() else None
     return PhotoSet(root=root, paths=paths, names=names, boxes=boxes, gt=gt, sizes=sizes,
-                    orientations=orients, box_sources=sources)
+                    orientations=orients, box_sources=sources, mask_paths=mask_paths)
 
 
 def load_crops(photo_set: PhotoSet, size: int, scale: float = 1.15) -> list[Crop]:
@@ -332,6 +394,22 @@ def keypoint_boxes(photo_set: PhotoSet, crops: list[Crop]) -> list[Box | None] |
         return None
     return [c.box if b is not None else None
             for c, b in zip(crops, photo_set.boxes, strict=True)]
+
+
+def keypoint_masks(photo_set: PhotoSet) -> list[Path | None] | None:
+    """The object mask file of each photo for feature matching (`colmap_engine.reconstruct`'s
+    `masks`, None for photos without one) when the set has masks and its background stands
+    still (`background.still_background`: a turntable, where features off the object would give
+    the room's rotation); None otherwise, so matching uses the boxes (on a walk around the
+    object, the moving background helps)."""
+    from relpose_cli.data.background import still_background
+
+    if not photo_set.mask_paths or all(m is None for m in photo_set.mask_paths):
+        return None
+    if not still_background(photo_set.paths, photo_set.sizes, photo_set.boxes):
+        return None
+    logger.info("the background stands still (a turntable): features on the object masks only")
+    return list(photo_set.mask_paths)
 
 
 def image_boxes(photo_set: PhotoSet) -> list[tuple[list[float], str]]:

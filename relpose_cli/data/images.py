@@ -17,7 +17,7 @@ Conventions
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,6 +80,39 @@ def exif_orientation(im: Image.Image) -> int:
     except Exception:  # malformed EXIF blocks must not stop us reading the pixels
         return 1
     return value if 1 <= value <= 8 else 1
+
+
+EXIF_FOCAL_35MM_TAG = 41989  # FocalLengthIn35mmFilm, in the Exif IFD
+
+
+def focal_from_exif(exif: Mapping[int, object] | None, width: int, height: int) -> float | None:
+    """Focal length in pixels from EXIF `FocalLengthIn35mmFilm`, else None.
+
+    The 35 mm equivalent is defined on the diagonal (43.27 mm for a 36×24 mm frame), which makes
+    the conversion independent of the EXIF orientation. `exif` is e.g. `PIL.Image.getexif()`
+    merged with its Exif IFD (`getexif().get_ifd(0x8769)`).
+    """
+    if not exif:
+        return None
+    try:
+        f35 = float(exif.get(EXIF_FOCAL_35MM_TAG))  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError):
+        return None
+    if not math.isfinite(f35) or f35 <= 0:
+        return None
+    return f35 * math.hypot(width, height) / math.hypot(36.0, 24.0)
+
+
+def exif_focal(path: str | Path, width: int, height: int) -> float | None:
+    """Focal length in pixels of the displayed width x height photo from its EXIF, else None."""
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif()
+            tags = dict(exif)
+            tags.update(exif.get_ifd(0x8769))  # the Exif IFD holds FocalLengthIn35mmFilm
+    except Exception:  # unreadable or malformed EXIF: no focal from it
+        return None
+    return focal_from_exif(tags, width, height)
 
 
 def image_info(path: str | Path) -> tuple[int, int, int]:

@@ -46,31 +46,51 @@ def _largest_reconstruction(maps: dict) -> dict[str, np.ndarray]:
     return best
 
 
-def run_colmap(image_dir: Path, work_dir: Path, names: Sequence[str], seed: int = 0
-               ) -> dict[str, np.ndarray]:
-    """Run SIFT + exhaustive matching + incremental mapping on `names` in image_dir.
+def run_colmap(image_dir: Path, work_dir: Path, names: Sequence[str], seed: int = 0,
+               mapper: str = "incremental") -> dict[str, np.ndarray]:
+    """Run SIFT + exhaustive matching + COLMAP's incremental (or "global") mapper on `names` in
+    image_dir, with pycolmap's defaults otherwise.
 
     -> {name: R_cam_from_world} of the largest model; {} when nothing could be reconstructed.
     """
+    return run_colmap_mappers(image_dir, work_dir, names, seed, (mapper,))[mapper]
+
+
+def run_colmap_mappers(image_dir: Path, work_dir: Path, names: Sequence[str], seed: int = 0,
+                       mappers: Sequence[str] = ("incremental", "global"),
+                       ) -> dict[str, dict[str, np.ndarray]]:
+    """`run_colmap` for several mappers on one extraction and matching: {mapper: registered}."""
     import pycolmap
 
     db = work_dir / "database.db"
-    out = work_dir / "sparse"
-    out.mkdir(parents=True, exist_ok=True)
     try:
         pycolmap.extract_features(
             db, image_dir, image_names=list(names),
             camera_mode=pycolmap.CameraMode.PER_IMAGE, device=pycolmap.Device.cpu,
         )
         pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-        options = pycolmap.IncrementalPipelineOptions()
-        options.random_seed = seed
-        options.num_threads = 1
-        maps = pycolmap.incremental_mapping(db, image_dir, out, options=options)
     except Exception as e:  # COLMAP failures count as "nothing registered", like the paper
         logger.warning("COLMAP failed: %s", e)
-        return {}
-    return _largest_reconstruction(maps)
+        return {m: {} for m in mappers}
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for mapper in mappers:
+        sparse = work_dir / f"sparse-{mapper}"
+        sparse.mkdir(parents=True, exist_ok=True)
+        try:
+            if mapper == "global":
+                options = pycolmap.GlobalPipelineOptions()
+                options.random_seed = seed
+                maps = pycolmap.global_mapping(db, image_dir, sparse, options=options)
+            else:
+                options = pycolmap.IncrementalPipelineOptions()
+                options.random_seed = seed
+                options.num_threads = 1
+                maps = pycolmap.incremental_mapping(db, image_dir, sparse, options=options)
+        except Exception as e:  # noqa: BLE001
+            logger.warning("COLMAP %s mapper failed: %s", mapper, e)
+            maps = {}
+        out[mapper] = _largest_reconstruction(maps)
+    return out
 
 
 def colmap_rotations(

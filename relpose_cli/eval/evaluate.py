@@ -10,14 +10,15 @@ tested with fakes and the same code runs the network, the regression baseline an
 Results are plain dicts (JSON-ready): per-sequence `rows`, per-category and summary tables
 recomputed from the rows, so shards merge by concatenating rows (`merge_results`).
 
-Two-view geometry methods ("hybrid" = coordinate ascent on learned + geometric factors,
-"geometry-only" = the factors alone; see relpose_cli.inference.geometry) also get the full
-frames, their object boxes and intrinsics K (`Views.frames / boxes / Ks`, `load_geometry_views`):
-file-backed datasets (CO3D, folders) read the full photos, take the square crop box the network
-crop uses (seq.boxes, else the mask's box, else the whole image) and the dataset's K when it is a
-plausible pixel K (else the default field of view); in-memory renders (the synthetic dataset)
-only keep their crops, so the crop itself is the "full image" and K is the crop's own
-intrinsics (the render camera shifted to the crop origin and scaled to the crop size).
+The geometry methods ("hybrid" = `relpose solve`'s default: pycolmap's reconstruction, its
+cameras kept and the learned energies placing the rest; "geometry-only" = that reconstruction
+alone; see relpose_cli.inference.colmap_engine) also get the full frames and their object boxes
+(`Views.frames / boxes`, `load_geometry_views`): file-backed datasets (CO3D, folders) read the
+full photos and take the square crop box the network crop uses (seq.boxes, else the mask's box,
+else the whole image); in-memory renders (the synthetic dataset) only keep their crops, so the
+crop itself is the "full image". No intrinsics are given: COLMAP calibrates the focal, as
+`relpose solve` does on photos without EXIF. The "colmap" row stays the plain pycolmap pipeline
+(whole images, one camera per image, incremental mapping).
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ METHODS = PIPELINE_METHODS + (
     "regression",  # direct relative-rotation regression linked by a spanning tree
     "colmap",  # SIFT + exhaustive matching + incremental mapping (pycolmap)
     "novel-view",  # register one new view given N views with ground-truth rotations
-    "hybrid",  # coordinate ascent on learned energies + two-view geometric factors, refined
-    "geometry-only",  # coordinate ascent on the two-view geometric factors alone (no network)
+    "hybrid",  # pycolmap's registered cameras kept, the learned energies place the rest
+    "geometry-only",  # our pycolmap reconstruction alone (no network)
 )
 GEOMETRY_METHODS = {"hybrid": "auto", "geometry-only": "only"}  # method -> --geometry mode
 DEFAULT_NS = (3, 5, 10, 20)
@@ -59,9 +60,8 @@ class Views:
     crops: (N, S, S, 3) uint8 RGB object crops. paths: source image files (None for in-memory
     datasets). seed: per-sequence seed for stochastic solvers. known: for "novel-view" only,
     (N-1, 3, 3) ground-truth R_cam_from_world of the first N-1 views; the last view is new.
-    For the two-view geometry methods only: frames, N full images (H, W, 3) uint8; boxes (N, 4)
-    object boxes (x1, y1, x2, y2) in their pixels (None = whole images); Ks (N, 3, 3) their
-    intrinsics.
+    For the geometry methods only: frames, N full images (H, W, 3) uint8; boxes (N, 4) object
+    boxes (x1, y1, x2, y2) in their pixels (None = whole images).
     """
 
     crops: np.ndarray
@@ -70,7 +70,6 @@ class Views:
     known: np.ndarray | None = None
     frames: list[np.ndarray] | None = None
     boxes: np.ndarray | None = None
-    Ks: np.ndarray | None = None
 
 
 # views, method -> (N, 3, 3) R_cam_from_world (any gauge, except "novel-view": the gauge of known)
@@ -178,14 +177,13 @@ def evaluate_sequence(
             if method in GEOMETRY_METHODS:
                 need = [int(i) for i in idx if int(i) not in full]
                 if need:
-                    frames, boxes, Ks = load_geometry_views(dataset, seq, need)
+                    frames, boxes = load_geometry_views(dataset, seq, need)
                     for k, i in enumerate(need):
-                        full[i] = (frames[k], None if boxes is None else boxes[k], Ks[k])
+                        full[i] = (frames[k], None if boxes is None else boxes[k])
                 parts = [full[int(i)] for i in idx]
-                views.frames = [f for f, _, _ in parts]
-                has_box = all(b is not None for _, b, _ in parts)
-                views.boxes = np.stack([b for _, b, _ in parts]) if has_box else None
-                views.Ks = np.stack([K for _, _, K in parts])
+                views.frames = [f for f, _ in parts]
+                has_box = all(b is not None for _, b in parts)
+                views.boxes = np.stack([b for _, b in parts]) if has_box else None
             start = time.perf_counter()
             R_pred = np.asarray(estimator(views, method), dtype=np.float64)
             seconds = time.perf_counter() - start
@@ -210,29 +208,8 @@ def evaluate_sequence(
     return rows, skipped
 
 
-def plausible_K(K: np.ndarray, width: int, height: int) -> bool:
-    """Whether K (3, 3) looks like pixel intrinsics of a width x height image.
-
-    Datasets without real intrinsics store placeholders (e.g. the identity); those fail here:
-    positive focals of at least a tenth of the image and a principal point inside the image.
-    """
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        return False
-    side = 0.1 * max(width, height)
-    return bool(K[0, 0] >= side and K[1, 1] >= side and 0 < K[0, 2] < width
-                and 0 < K[1, 2] < height and np.allclose(K[2], [0.0, 0.0, 1.0]))
-
-
-def _frame_K(seq: Sequence, i: int, width: int, height: int) -> np.ndarray:
-    from relpose_cli.inference.geometry import default_intrinsics
-
-    K = np.asarray(seq.K[i], dtype=np.float64)
-    return K if plausible_K(K, width, height) else default_intrinsics(width, height)
-
-
-def _file_frame(seq: Sequence, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Full photo (H, W, 3), the square box of its network crop (4,) and K (3, 3) of frame i.
+def _file_frame(seq: Sequence, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """Full photo (H, W, 3) and the square box of its network crop (4,) of frame i.
 
     Box priority as in `relpose_cli.data.co3d.crop_frame`: seq.boxes, the mask, the whole image.
     """
@@ -243,13 +220,13 @@ def _file_frame(seq: Sequence, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarr
     h, w = image.shape[:2]
     path = str(seq.image_paths[i])
     sq = whole_image_box(w, h) if box is None else square_box(check_box(box, w, h, path))
-    return image, np.asarray(sq, dtype=np.float64), _frame_K(seq, i, w, h)
+    return image, np.asarray(sq, dtype=np.float64)
 
 
 def load_geometry_views(
     dataset: SequenceDataset, seq: Sequence, indices: list[int]
-) -> tuple[list[np.ndarray], np.ndarray | None, np.ndarray]:
-    """Full frames, object boxes (k, 4) or None and intrinsics (k, 3, 3) of frames `indices`.
+) -> tuple[list[np.ndarray], np.ndarray | None]:
+    """Full frames and object boxes (k, 4) or None of frames `indices`.
 
     A dataset may provide its own `load_frames(seq, indices)` (the in-memory renders do);
     otherwise the frames are read from seq.image_paths (see the module docstring).
@@ -258,7 +235,7 @@ def load_geometry_views(
     if own is not None:
         return own(seq, indices)
     parts = [_file_frame(seq, int(i)) for i in indices]
-    return [p[0] for p in parts], np.stack([p[1] for p in parts]), np.stack([p[2] for p in parts])
+    return [p[0] for p in parts], np.stack([p[1] for p in parts])
 
 
 def run_evaluation(
@@ -420,6 +397,23 @@ def merge_results(results: list[dict[str, Any]]) -> dict[str, Any]:
 # Estimators backed by the network, the regression baseline and COLMAP
 
 
+def reconstruct_frames(frames: list[np.ndarray], boxes: np.ndarray | None, seed: int = 0):
+    """`colmap_engine.reconstruct` of in-memory frames (written as PNGs to a temporary folder)."""
+    import tempfile
+
+    from PIL import Image
+
+    from relpose_cli.inference.colmap_engine import reconstruct
+
+    with tempfile.TemporaryDirectory(prefix="relpose-eval-") as tmp:
+        paths = []
+        for k, frame in enumerate(frames):
+            paths.append(Path(tmp) / f"{k:03d}.png")
+            Image.fromarray(frame).save(paths[-1])
+        sizes = [(f.shape[1], f.shape[0]) for f in frames]
+        return reconstruct(paths, sizes, None if boxes is None else list(boxes), seed=seed)
+
+
 def model_estimator(
     model: Any | None,
     regression: Any | None = None,
@@ -432,8 +426,8 @@ def model_estimator(
     model: a RelPoseModel (needed for the pipeline methods, novel-view and hybrid); regression: a
     RegressionModel (needed for "regression"). iterations / samples: solver overrides (None =
     the pipeline's defaults; the "-faithful" method uses the paper's settings). "hybrid" and
-    "geometry-only" run coordinate ascent with `--geometry auto` / `only` on two-view factors
-    estimated from Views.frames / boxes / Ks (inside the timed call), λ = the default weight.
+    "geometry-only" are `relpose solve --geometry auto` / `only` on Views.frames / boxes (the
+    reconstruction inside the timed call).
     """
     import torch
 
@@ -456,18 +450,19 @@ def model_estimator(
             return regression_rotations(reg, to_tensor(list(views.crops))).numpy()
         images = to_tensor(list(views.crops))
         if method in GEOMETRY_METHODS:
-            from relpose_cli.inference.pipeline import estimate_geometry_factors, estimate_rotations
+            from relpose_cli.inference.pipeline import (
+                colmap_hybrid_rotations,
+                colmap_only_rotations,
+            )
 
-            mode = GEOMETRY_METHODS[method]
-            net = needs(model, method, "a RelPose model (--weights)") if mode != "only" else None
             frames = needs(views.frames, method, "full frames (Views.frames)")
-            Ks = needs(views.Ks, method, "intrinsics (Views.Ks)")
-            factors = estimate_geometry_factors(frames, views.boxes, Ks)
+            recon = reconstruct_frames(frames, views.boxes, views.seed)
+            if GEOMETRY_METHODS[method] == "only":
+                return colmap_only_rotations(recon, len(frames)).rotations.numpy()
+            net = needs(model, method, "a RelPose model (--weights)")
             with torch.no_grad():
-                res = estimate_rotations(
-                    net, images, method="coordinate-ascent", seed=views.seed,
-                    iterations=iterations, samples=samples, factors=factors, geometry=mode,
-                )
+                res = colmap_hybrid_rotations(net, images, recon, seed=views.seed,
+                                              iterations=iterations, samples=samples)
             return res.rotations.detach().double().numpy()
         net = needs(model, method, "a RelPose model (--weights)")
         if method == "novel-view":
@@ -561,18 +556,11 @@ class InMemoryDataset:
     def sequences(self) -> list[Sequence]:
         return list(self._seqs)
 
-    def load_frames(
-        self, seq: Sequence, indices: Any
-    ) -> tuple[list[np.ndarray], None, np.ndarray]:
-        """The stored renders as full frames (no box: the whole render) and their K (k, 3, 3).
-
-        Only crops are kept, so a frame is its crop; K is seq.K (the synthetic dataset stores
-        the crop's own intrinsics there) when plausible, else the default field of view.
-        """
+    def load_frames(self, seq: Sequence, indices: Any) -> tuple[list[np.ndarray], None]:
+        """The stored renders as full frames (no box: the whole render); only crops are kept,
+        so a frame is its crop."""
         imgs = self._images[f"{seq.category}/{seq.name}"][list(indices)]
-        Ks = np.stack([_frame_K(seq, int(i), im.shape[1], im.shape[0])
-                       for i, im in zip(indices, imgs, strict=True)])
-        return list(imgs), None, Ks
+        return list(imgs), None
 
     def load_crops(self, seq: Sequence, indices: Any, size: int) -> np.ndarray:
         from PIL import Image

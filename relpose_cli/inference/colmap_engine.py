@@ -1,12 +1,13 @@
 """pycolmap as the geometric engine: the photos' own reconstruction, where it registers them.
 
 One shared camera (SIMPLE_RADIAL, so COLMAP refines a single focal length for the set: photos
-of one capture share their lens), SIFT inside the object boxes or masks when given (in a
-turntable capture the background moves against the object, and its features would give the
-room's rotation), exhaustive matching (N ≤ 20), then a mapper. The largest reconstruction's
-cameras are returned by image index; images it leaves out, or every image when mapping fails,
-are simply absent. Nothing here imports pycolmap until it is called, and a missing pycolmap or a
-failed reconstruction is one warning line and an empty result, never an error.
+of one capture share their lens), SIFT on the object when its masks (slightly shrunk) or boxes
+are given (in a turntable capture the background moves against the object, and its features
+would give the room's rotation), exhaustive matching (N ≤ 20), then a mapper. The largest
+reconstruction's cameras are returned by image index; images it leaves out, or every image
+when mapping fails, are simply absent. Nothing here imports pycolmap until it is called, and a
+missing pycolmap or a failed reconstruction is one warning line and an empty result, never an
+error.
 
 Which mapper (`incremental_mapping` or the global `global_mapping`) is measured in
 `bench/colmap_paths.py`; see RESULTS.md.
@@ -19,13 +20,25 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from PIL import Image
 
+from relpose_cli.data.images import MASK_THRESHOLD
 from relpose_cli.log import logger
 
 MAPPERS = ("global", "incremental")
 MAX_IMAGE_SIZE = 1600  # SIFT on at most this many pixels on the long side
+# SIFT budget (bench/sift_budget.py): photos of at least LARGE px on the long side are read at
+# LARGE px, without COLMAP's upsampled first octave, for LARGE_FEATURES features: on
+# 1000-px gold_cape that registered as much at a fifth of the time; smaller images (the 512-px
+# renders) keep COLMAP's defaults, whose upsampled octave registered 0.42 of them against 0.24.
+LARGE = 1000
+LARGE_FEATURES = 4096
+# Object masks are shrunk by 2% of the long side: keypoints on the silhouette see the background
+# too, which stands still on a turntable and pulls towards the room (bench/turntable_still.py).
+MASK_MARGIN = -0.02
+MIN_KEPT = 0.25  # a shrunk mask keeping less of the object than this: the mask as given
 
 
 @dataclass
@@ -37,33 +50,77 @@ class Reconstruction:
     rotations: dict[int, np.ndarray] = field(default_factory=dict)
     focal: float | None = None
     mapper: str = "global"
+    calibrated_focal: float | None = None  # the view graph's self-calibration, before mapping
 
 
 def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
                seed: int) -> dict:
     """pycolmap's global or incremental mapper on a matched database -> its reconstructions."""
+    # One thread: the mappers' threads make runs differ by degrees; mapping takes < 1 s of a
+    # 20-photo reconstruction (bench/sift_budget.py), extraction and matching keep theirs.
     if mapper == "global":
         opts = pycolmap.GlobalPipelineOptions()
         opts.random_seed = seed
+        opts.num_threads = 1
         return pycolmap.global_mapping(database, images, out, options=opts)
     opts = pycolmap.IncrementalPipelineOptions()
     opts.random_seed = seed
+    opts.num_threads = 1
     return pycolmap.incremental_mapping(database, images, out, options=opts)
 
 
+def grow_mask(mask: np.ndarray, margin: float = MASK_MARGIN) -> np.ndarray:
+    """The (H, W) bool foreground of a [0, 1] mask grown (margin > 0) or shrunk (margin < 0) by
+    a disc of radius |margin| times the image's long side. A thin object that shrinking would
+    leave with under MIN_KEPT of its pixels keeps its mask as given."""
+    fg = np.asarray(mask) > MASK_THRESHOLD
+    radius = abs(margin) * max(fg.shape)
+    if radius < 0.5 or not fg.any():
+        return fg
+    # distance of every pixel to the nearest pixel of the other side: exact disc morphology
+    other = fg if margin < 0 else ~fg
+    dist = cv2.distanceTransform(other.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    if margin > 0:
+        return dist <= radius
+    core = dist > radius
+    return core if core.sum() >= MIN_KEPT * fg.sum() else fg
+
+
+def _box_mask(box, w: int, h: int) -> np.ndarray:
+    mask = np.zeros((h, w), bool)
+    x1, y1, x2, y2 = (int(round(float(v))) for v in box)
+    mask[max(y1, 0):max(y2, 0), max(x1, 0):max(x2, 0)] = True
+    return mask
+
+
 def _write_masks(folder: Path, names: Sequence[str], sizes: Sequence[tuple[int, int]],
-                 boxes: Sequence | None) -> bool:
-    """COLMAP mask files (white = keep features) from object boxes; False when there are none."""
-    if boxes is None or all(b is None for b in boxes):
+                 boxes: Sequence | None, masks: Sequence | None = None,
+                 orientations: Sequence[int] | None = None,
+                 margin: float = MASK_MARGIN) -> bool:
+    """COLMAP mask files (white = keep features): the object mask, grown or shrunk by `margin`
+    (`grow_mask`), where one is given, else the object box, else the whole image; False (no
+    files) when there are neither."""
+    if (boxes is None or all(b is None for b in boxes)) and (
+            masks is None or all(m is None for m in masks)):
         return False
-    for name, (w, h), box in zip(names, sizes, boxes, strict=True):
-        mask = np.zeros((h, w), np.uint8)
-        if box is None:
-            mask[:] = 255
-        else:
-            x1, y1, x2, y2 = (int(round(float(v))) for v in box)
-            mask[max(y1, 0):max(y2, 0), max(x1, 0):max(x2, 0)] = 255
-        Image.fromarray(mask).save(folder / f"{name}.png")
+    from relpose_cli.data.folder import displayed_mask
+    from relpose_cli.errors import RelposeError
+
+    for k, (name, (w, h)) in enumerate(zip(names, sizes, strict=True)):
+        keep = None
+        if masks is not None and masks[k] is not None:
+            orient = orientations[k] if orientations is not None else 1
+            try:
+                keep = grow_mask(displayed_mask(masks[k], (w, h), orient, name), margin)
+            except RelposeError as e:
+                logger.warning("image %d: unusable mask (%s); using its box", k, e)
+            if keep is not None and not keep.any():
+                logger.warning("image %d: empty mask; using its box", k)
+                keep = None
+        if keep is None:
+            box = boxes[k] if boxes is not None else None
+            keep = np.ones((h, w), bool) if box is None else _box_mask(box, w, h)
+        Image.fromarray(keep.astype(np.uint8) * 255).save(folder / f"{name}.png")
     return True
 
 
@@ -74,10 +131,21 @@ def reconstruct(
     orientations: Sequence[int] | None = None,
     mapper: str = "global",
     seed: int = 0,
+    masks: Sequence | None = None,
+    mask_margin: float = MASK_MARGIN,
+    focal: float | None = None,
 ) -> Reconstruction:
     """Reconstruct the photos `paths` (displayed sizes `sizes`, optional object boxes in
     displayed pixels). Photos with an EXIF rotation are handed to COLMAP as displayed, so its
-    cameras are those of the pictures a person sees."""
+    cameras are those of the pictures a person sees.
+
+    masks: optional per-photo object masks (PNG paths or (h, w) arrays, None for a photo
+    without one) in displayed or stored pixels, or scaled (`folder.displayed_mask`). Features
+    are then taken on the object only, its mask grown (> 0) or shrunk (< 0, the default) by
+    `mask_margin` times the long side; photos without a usable mask keep their box (or the
+    whole image). focal: a known focal in pixels (--focal, EXIF) the shared camera starts from;
+    without it the focal is self-calibrated from the view graph (`focal_calibration`) before
+    mapping, and the mapper refines it either way."""
     if mapper not in MAPPERS:
         raise ValueError(f"unknown mapper {mapper!r}")
     try:
@@ -88,19 +156,23 @@ def reconstruct(
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # COLMAP logs every step: keep its lines off the terminal
     try:
-        return _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper, seed)
+        return _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper, seed, masks,
+                            mask_margin, focal)
     finally:
         pycolmap.logging.minloglevel = level
 
 
-def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str,
-                 seed: int) -> Reconstruction:
+def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed: int,
+                 masks=None, mask_margin: float = MASK_MARGIN,
+                 focal: float | None = None) -> Reconstruction:
+    from relpose_cli.inference.focal_calibration import calibrate_focal
+
     pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
     names = [f"{k:03d}{Path(p).suffix.lower()}" for k, p in enumerate(paths)]
     with tempfile.TemporaryDirectory(prefix="relpose-colmap-") as tmp:
         tmp_path = Path(tmp)
-        images, masks, out = tmp_path / "images", tmp_path / "masks", tmp_path / "sparse"
-        for d in (images, masks, out):
+        images, mask_dir, out = tmp_path / "images", tmp_path / "masks", tmp_path / "sparse"
+        for d in (images, mask_dir, out):
             d.mkdir()
         for k, (name, p) in enumerate(zip(names, paths, strict=True)):
             if orientations is not None and orientations[k] != 1:
@@ -112,18 +184,28 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str,
                 (images / name).symlink_to(Path(p).resolve())
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "SIMPLE_RADIAL"
-        if _write_masks(masks, names, sizes, boxes):
-            reader.mask_path = str(masks)
+        if _write_masks(mask_dir, names, sizes, boxes, masks, orientations, mask_margin):
+            reader.mask_path = str(mask_dir)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = MAX_IMAGE_SIZE
+        if max(max(size) for size in sizes) >= LARGE:
+            extraction.max_image_size = LARGE
+            extraction.sift.first_octave = 0
+            extraction.sift.max_num_features = LARGE_FEATURES
+        shared = len(set(map(tuple, sizes))) == 1  # one camera needs one image size
+        if focal is not None and shared:
+            w, h = sizes[0]
+            reader.camera_params = f"{focal},{w / 2},{h / 2},0"
         db = tmp_path / "database.db"
+        calibrated = None
         try:
-            shared = len(set(map(tuple, sizes))) == 1  # one camera needs one image size
             mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
             pycolmap.extract_features(db, images, image_names=names, camera_mode=mode,
                                       reader_options=reader, extraction_options=extraction,
                                       device=pycolmap.Device.cpu)
             pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+            if focal is None and shared:
+                calibrated = calibrate_focal(pycolmap, db, seed=seed)
             maps = run_mapper(pycolmap, db, images, out, mapper, seed)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
             logger.warning("COLMAP reconstruction failed (%s): learned energies only", e)
@@ -136,6 +218,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str,
         if len(posed) > len(best.rotations):
             focals = [float(c.params[0]) for c in rec.cameras.values()]
             best = Reconstruction(posed, focals[0] if len(focals) == 1 else None, mapper)
-    logger.info("COLMAP (%s mapper) registered %d of %d images", mapper, len(best.rotations),
-                len(paths))
+    best.calibrated_focal = calibrated
+    logger.info("COLMAP (%s mapper) registered %d of %d images (focal %s, view graph %s)",
+                mapper, len(best.rotations), len(paths), best.focal, calibrated)
     return best

@@ -6,11 +6,10 @@ made on the table and whose steps are scored by the MLP itself. faithful=True is
 a full level-3 table (36,864 rotations) for the MST, then 200 random-camera steps with 250,000
 uniform samples each, all scored by the MLP.
 
-Two-view geometry (`geometry` = "auto" | "off" | "only", see relpose_cli.inference.geometry):
-"auto" adds the factors λ·g_ij of the pairs with a trustworthy SIFT + essential-matrix estimate
-to the learned energies (pairs without one keep the learned energy, so no factors = learned
-only, bit for bit); "only" solves on the factors alone over a flat table (no model needed);
-after the solve, both refine the rotations below the grid resolution over the geometric edges.
+Geometry (`relpose solve --geometry`, relpose_cli.inference.colmap_engine): pycolmap's
+reconstruction of the photos, where it registers at least MIN_REGISTERED of them, gives fixed
+cameras and the learned energies place the rest (`colmap_hybrid_rotations`); with fewer, the
+result is the learned solve bit for bit. `colmap_only_rotations` is the reconstruction alone.
 """
 
 from __future__ import annotations
@@ -23,10 +22,7 @@ import torch
 from torch import Tensor
 
 from relpose_cli.errors import RelposeError
-from relpose_cli.geometry.so3_grid import healpix_grid
-from relpose_cli.inference import geometry as geo
 from relpose_cli.inference.pairwise import (
-    GridTableScorer,
     ModelScorer,
     PairwiseTable,
     compute_table,
@@ -60,7 +56,7 @@ class SolveResult:
     rotations: Tensor
     confidence: Tensor
     history: list[float]
-    table: PairwiseTable
+    table: PairwiseTable | None  # None for the geometry alone (no model)
     settings: dict[str, Any] = field(default_factory=dict)
 
 
@@ -104,52 +100,6 @@ def build_scorer(
     return ModelScorer(model, feats, table)
 
 
-def estimate_geometry_factors(
-    images: list[np.ndarray],
-    boxes: list | np.ndarray | None,
-    Ks: list[np.ndarray] | np.ndarray,
-    progress=None,
-) -> dict[tuple[int, int], geo.Factor]:
-    """Two-view factors of N full images (H, W, 3) uint8 with object boxes and Ks (N, 3, 3).
-
-    `geo.estimate_factors` with a "two-view geometry" task in the Rich `progress` (if given).
-    """
-    return geo.estimate_factors(images, boxes, Ks, progress=_task(progress, "two-view geometry"))
-
-
-def _geometry_only_scorer(
-    n: int, faithful: bool, level: int | None, factors, weight: float
-) -> geo.HybridScorer:
-    """The factors alone on a flat table over the HEALPix grid the learned table would use."""
-    lv = (FAITHFUL_TABLE if faithful else FAST_TABLE)["level"] if level is None else level
-    lost = _unreached(n, factors)
-    if lost:
-        logger.warning(
-            "--geometry only: %d of %d images share no two-view factor with the first image "
-            "(directly or through others); their rotations are arbitrary", len(lost), n,
-        )
-    # geo.geometry_only_scorer's flat table, with the KD-tree nearest lookup of GridTableScorer
-    # (TableScorer's dense (Q, G) lookup on the 36,864-rotation grid made a 20-image solve ~60x
-    # slower); same energies, same answers.
-    grid = healpix_grid(lv)
-    flat = GridTableScorer(grid, torch.zeros(n, n, grid.shape[0], dtype=torch.float32))
-    return geo.HybridScorer(flat, factors, weight)
-
-
-def _unreached(n: int, factors) -> list[int]:
-    """Images not connected to image 0 through pairs with a factor."""
-    links: dict[int, set[int]] = {k: set() for k in range(n)}
-    for i, j in factors:
-        links[i].add(j)
-        links[j].add(i)
-    seen, todo = {0}, [0]
-    while todo:
-        for m in links[todo.pop()] - seen:
-            seen.add(m)
-            todo.append(m)
-    return [k for k in range(n) if k not in seen]
-
-
 def estimate_rotations(
     model,
     images: Tensor,
@@ -162,33 +112,30 @@ def estimate_rotations(
     level: int | None = None,
     coarse_level: int | None = -1,
     top_cells: int | None = None,
-    factors: dict[tuple[int, int], geo.Factor] | None = None,
-    geometry: str = "off",
-    geometry_weight: float = geo.DEFAULT_WEIGHT,
 ) -> SolveResult:
     """Rotations of N images (N, 3, S, S) by `method` (one of METHODS).
 
     iterations: coordinate-ascent steps (faithful, default 200) / max sweeps (fast, default 10) /
     gradient-ascent Adam steps (default 200). samples: uniform candidates per step (faithful
     default 250,000; fast default 0). progress: a Rich Progress (tasks features, pairs,
-    iterations) or None. factors: two-view factors {(i, j): Factor on R_j_from_i} (from
-    `estimate_geometry_factors`); geometry: "off" ignores them, "auto" adds them to the learned
-    energies (weight λ = geometry_weight), "only" uses them alone (`model` may then be None and
-    only images.shape[0] is read); with factors, "auto" and "only" end with
-    `geo.refine_rotations`.
+    iterations) or None. level / coarse_level / top_cells: see `build_scorer`.
     """
     if method not in METHODS:
         raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    geo.check_mode(geometry)
-    factors = dict(factors or {})
-    if geometry == "only":
-        if images.shape[0] < 2:
-            raise RelposeError(f"need at least 2 images, got {images.shape[0]}")
-        scorer = _geometry_only_scorer(images.shape[0], faithful, level, factors, geometry_weight)
-    else:
-        scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress)
-        if geometry == "auto" and factors:
-            scorer = geo.HybridScorer(scorer, factors, geometry_weight)
+    scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress)
+    return solve_on(scorer, method, seed, iterations, samples, faithful, progress)
+
+
+def solve_on(
+    scorer: ModelScorer,
+    method: str = "coordinate-ascent",
+    seed: int = 0,
+    iterations: int | None = None,
+    samples: int | None = None,
+    faithful: bool = False,
+    progress=None,
+) -> SolveResult:
+    """`estimate_rotations` on a scorer that is already built."""
     gen = torch.Generator().manual_seed(seed)
     if method == "sequential":
         res = sequential(scorer)
@@ -206,15 +153,7 @@ def estimate_rotations(
             scorer, init, iterations=200 if iterations is None else iterations,
             progress=_task(progress, "iterations"),
         )
-    rotations, confidence = res.rotations, res.confidence
-    refined = geometry != "off" and bool(factors)
-    if refined:
-        rotations = geo.refine_rotations(rotations, factors)
-        confidence = camera_confidence(scorer, rotations)
-    # the geometry-only scorer has no model table (and makes no MLP evaluations)
-    table = getattr(scorer, "table", None)
-    if table is None:
-        table = PairwiseTable(scorer.grid, scorer.energies, 0)
+    table = scorer.table
     settings = {
         "method": method,
         "faithful": faithful,
@@ -223,12 +162,9 @@ def estimate_rotations(
         "samples": samples,
         "evaluations": table.evaluations + int(getattr(scorer, "evaluations", 0)),
         "grid_level": _level_of(table.grid.shape[0]),
-        "geometry": geometry,
-        "geometry_weight": float(geometry_weight),
-        "geometry_factors": len(factors) if geometry != "off" else 0,
-        "geometry_refined": refined,
+        "geometry": "off",
     }
-    return SolveResult(rotations, confidence, res.history, table, settings)
+    return SolveResult(res.rotations, res.confidence, res.history, table, settings)
 
 
 def _level_of(size: int) -> int | None:
@@ -273,45 +209,75 @@ MIN_REGISTERED = 3  # fewer COLMAP-registered images than this: solve learned-on
 
 
 def colmap_hybrid_rotations(
-    model, images: Tensor, recon, seed: int = 0, progress=None
+    model,
+    images: Tensor,
+    recon,
+    seed: int = 0,
+    progress=None,
+    method: str = "coordinate-ascent",
+    iterations: int | None = None,
+    samples: int | None = None,
+    faithful: bool = False,
+    **table_opts,
 ) -> SolveResult:
-    """Hybrid v2: COLMAP's cameras kept fixed, the learned energies place the rest.
+    """Hybrid v2 (`relpose solve`'s default): COLMAP's cameras kept, the learned energies place
+    the rest.
 
-    recon: a `colmap_engine.Reconstruction` of the same N images. With fewer than
-    MIN_REGISTERED registered images this is exactly `estimate_rotations(model, images,
-    seed=seed)` (learned only, geometry off). Otherwise the joint learned solution (MST, then
-    coordinate ascent) is rotated onto COLMAP's frame (the rotation that best maps its
-    registered cameras onto COLMAP's), those cameras are replaced by COLMAP's, and coordinate
-    ascent moves only the others against all pairs. Starting from the joint solution, rather
-    than adding the other cameras one by one to the registered ones, keeps what the pairs among
-    the unregistered images say.
+    recon: a `colmap_engine.Reconstruction` of the same N images. The learned solve is
+    `estimate_rotations` with the same arguments; with fewer than MIN_REGISTERED registered
+    images it is the result, bit for bit. Otherwise the learned solution is rotated onto
+    COLMAP's frame (the rotation that best maps its registered cameras onto COLMAP's), those
+    cameras are replaced by COLMAP's, and coordinate ascent moves only the others against all
+    pairs. Starting from the joint solution, rather than adding the other cameras one by one to
+    the registered ones, keeps what the pairs among the unregistered images say.
     """
+    if method not in METHODS:
+        raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     n = images.shape[0]
+    scorer = build_scorer(model, images, faithful, progress=progress, **table_opts)
+    learned = solve_on(scorer, method, seed, iterations, samples, faithful, progress)
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
-    extra = {"geometry": "colmap", "colmap_mapper": recon.mapper,
+    extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
              "colmap_registered": len(registered)}
     if len(registered) < MIN_REGISTERED:
-        res = estimate_rotations(model, images, seed=seed, progress=progress)
-        res.settings.update(extra, colmap_used=False)
-        return res
-    scorer = build_scorer(model, images, progress=progress)
-    gen = torch.Generator().manual_seed(seed)
+        learned.settings.update(extra, colmap_used=False)
+        return learned
     new = [k for k in range(n) if k not in registered]
     if new:
-        learned = coordinate_ascent(scorer, mst(scorer).rotations, gen).rotations.double()
+        R_learned = learned.rotations.double()
         keys = sorted(registered)
         # the rotation G maximising Σ tr(Gᵀ R_kᵀ C_k) is the nearest rotation to Σ R_kᵀ C_k
-        init = learned @ orthonormalise(sum(learned[k].T @ registered[k] for k in keys))
+        init = R_learned @ orthonormalise(sum(R_learned[k].T @ registered[k] for k in keys))
         for k in keys:
             init[k] = registered[k]
+        gen = torch.Generator().manual_seed(seed)
         R = coordinate_ascent(scorer, init, gen, free=new,
-                              progress=_task(progress, "iterations")).rotations
+                              progress=_task(progress, "placing")).rotations
     else:
         R = torch.stack([registered[k] for k in range(n)])
     with torch.no_grad():
         history = [float(joint_score(scorer, R))]
     R = regauge(R)
-    settings = {"method": "coordinate-ascent", "seed": seed, "new": new, **extra,
-                "colmap_used": True}
+    settings = {**learned.settings, "new": new, **extra, "colmap_used": True}
     return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)
+
+
+def colmap_only_rotations(recon, n: int) -> SolveResult:
+    """The reconstruction alone (`--geometry only`, no model): registered cameras as COLMAP has
+    them, gauged so the first registered one is I; every other image gets I and confidence 0
+    (one warning line names how many)."""
+    registered = sorted(k for k in recon.rotations if 0 <= k < n)
+    R = torch.eye(3, dtype=torch.float64).repeat(n, 1, 1)
+    confidence = torch.zeros(n, dtype=torch.float64)
+    if registered:
+        anchor = torch.as_tensor(recon.rotations[registered[0]], dtype=torch.float64).T
+        for k in registered:
+            R[k] = orthonormalise(torch.as_tensor(recon.rotations[k], dtype=torch.float64) @ anchor)
+            confidence[k] = 1.0
+    if len(registered) < n:
+        logger.warning("--geometry only: COLMAP registered %d of %d images; the others keep the "
+                       "identity rotation (confidence 0)", len(registered), n)
+    settings = {"method": "colmap", "geometry": "only", "colmap_mapper": recon.mapper,
+                "colmap_registered": len(registered)}
+    return SolveResult(R, confidence, [], None, settings)

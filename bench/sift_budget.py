@@ -1,0 +1,118 @@
+"""Bench: how much SIFT the geometric engine needs — registration, accuracy and seconds.
+
+Our engine's settings (one shared SIMPLE_RADIAL camera, keypoints inside the object boxes,
+exhaustive matching, global mapper) with four SIFT budgets: (max image size, max features,
+first octave) = COLMAP's defaults at 1600 px (8192 features, first octave -1: the image is
+upsampled once), then first octave 0 at 1600 / 1000 / 800 px. For each set, N and draw (uniform,
+then random draws): images registered, Acc@30 over all ordered pairs (identity where
+unregistered) and over the registered pairs only, and the seconds of extraction, matching and
+mapping with the load average. One JSON line per run.
+
+    python bench/sift_budget.py ../shared/photos/posed/gold_cape /tmp/tt_test/obj0 --ns 5,10,20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed set)
+
+from relpose_cli.data.folder import keypoint_boxes, load_crops, load_photo_set  # noqa: E402
+from relpose_cli.data.sampling import draws  # noqa: E402
+from relpose_cli.inference import colmap_engine as ce  # noqa: E402
+from relpose_cli.inference.pipeline import pairwise_accuracy  # noqa: E402
+
+BUDGETS = [(1600, 8192, -1), (1600, 8192, 0), (1000, 4096, 0), (800, 4096, 0)]
+
+
+def run(pycolmap, ps, boxes, size: int, features: int, octave: int):
+    """Registered rotations by index and (extract, match, map) seconds."""
+    pycolmap.logging.minloglevel = 3
+    pycolmap.set_random_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_path = Path(tmp)
+        images, masks, out = tmp_path / "images", tmp_path / "masks", tmp_path / "sparse"
+        for d in (images, masks, out):
+            d.mkdir()
+        names = [f"{k:03d}{p.suffix.lower()}" for k, p in enumerate(ps.paths)]
+        for name, p in zip(names, ps.paths, strict=True):
+            (images / name).symlink_to(p.resolve())
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "SIMPLE_RADIAL"
+        if ce._write_masks(masks, names, ps.sizes, boxes):
+            reader.mask_path = str(masks)
+        ex = pycolmap.FeatureExtractionOptions()
+        ex.max_image_size = size
+        ex.sift.max_num_features = features
+        ex.sift.first_octave = octave
+        db = tmp_path / "db.db"
+        t0 = time.perf_counter()
+        pycolmap.extract_features(db, images, image_names=names,
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=ex, device=pycolmap.Device.cpu)
+        t1 = time.perf_counter()
+        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+        t2 = time.perf_counter()
+        try:
+            maps = ce.run_mapper(pycolmap, db, images, out, "global", 0)
+        except Exception:  # noqa: BLE001 - a failed mapping registers nothing
+            maps = {}
+        t3 = time.perf_counter()
+    best: dict[int, np.ndarray] = {}
+    for rec in maps.values():
+        posed = {int(im.name[:3]): np.asarray(im.cam_from_world().rotation.matrix())
+                 for im in rec.images.values() if im.has_pose}
+        if len(posed) > len(best):
+            best = posed
+    return best, (t1 - t0, t2 - t1, t3 - t2)
+
+
+def main() -> None:
+    import pycolmap
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folders", nargs="+", type=Path)
+    ap.add_argument("--ns", default="5,10,20")
+    ap.add_argument("--draws", type=int, default=1, help="random draws besides uniform")
+    args = ap.parse_args()
+    for folder in args.folders:
+        src = load_photo_set(folder)
+        for n in (int(v) for v in args.ns.split(",")):
+            for label, idx in draws(len(src), n, args.draws, 0):
+                with tempfile.TemporaryDirectory() as tmp:
+                    sub = Path(tmp) / "set"
+                    _link_set(src, idx, sub, with_masks=(src.root / "masks").is_dir())
+                    if (src.root / "bboxes.json").is_file():
+                        (sub / "bboxes.json").symlink_to((src.root / "bboxes.json").resolve())
+                    ps = load_photo_set(sub, box="auto")
+                    boxes = keypoint_boxes(ps, load_crops(ps, 224))
+                    R_gt = np.stack([ps.gt[name].R for name in ps.names])
+                    for size, features, octave in BUDGETS:
+                        reg, (te, tm, tmap) = run(pycolmap, ps, boxes, size, features, octave)
+                        R = np.tile(np.eye(3), (n, 1, 1))
+                        for k, r in reg.items():
+                            R[k] = r
+                        keys = sorted(reg)
+                        acc_reg = (pairwise_accuracy(np.stack([reg[k] for k in keys]),
+                                                     R_gt[keys])[30.0]
+                                   if len(keys) >= 2 else None)
+                        print(json.dumps({
+                            "set": folder.name, "n": n, "draw": label, "size": size,
+                            "features": features, "octave": octave, "registered": len(reg),
+                            "acc30": round(pairwise_accuracy(R, R_gt)[30.0], 3),
+                            "acc30_registered": acc_reg, "s_extract": round(te, 2),
+                            "s_match": round(tm, 2), "s_map": round(tmap, 2),
+                            "load": round(os.getloadavg()[0], 1)}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
