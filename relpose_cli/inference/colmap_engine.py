@@ -29,12 +29,10 @@ from relpose_cli.log import logger
 
 MAPPERS = ("global", "incremental")
 MAX_IMAGE_SIZE = 1600  # SIFT on at most this many pixels on the long side
-# SIFT budget (bench/sift_budget.py): photos of at least LARGE px on the long side are read at
-# LARGE px, without COLMAP's upsampled first octave, for LARGE_FEATURES features: on
-# 1000-px gold_cape that registered as much at a fifth of the time; smaller images (the 512-px
-# renders) keep COLMAP's defaults, whose upsampled octave registered 0.42 of them against 0.24.
-LARGE = 1000
-LARGE_FEATURES = 4096
+# COLMAP's own SIFT settings otherwise (first octave -1, 8192 features): reading large photos at
+# 1000 px without the upsampled octave was as accurate on 1000-px gold_cape at a fifth of the
+# time, but registered 0 instead of 5 of 5 CO3D frames (1275 px) and fewer of the 512-px renders
+# (bench/sift_budget.py, RESULTS.md), so accuracy keeps the defaults.
 # Object masks are shrunk by 2% of the long side: keypoints on the silhouette see the background
 # too, which stands still on a turntable and pulls towards the room (bench/turntable_still.py).
 MASK_MARGIN = -0.02
@@ -188,10 +186,6 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             reader.mask_path = str(mask_dir)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = MAX_IMAGE_SIZE
-        if max(max(size) for size in sizes) >= LARGE:
-            extraction.max_image_size = LARGE
-            extraction.sift.first_octave = 0
-            extraction.sift.max_num_features = LARGE_FEATURES
         shared = len(set(map(tuple, sizes))) == 1  # one camera needs one image size
         if focal is not None and shared:
             w, h = sizes[0]
