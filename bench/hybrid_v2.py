@@ -155,7 +155,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reference", choices=("gt", "colmap"), default="gt")
     ap.add_argument("--jsonl", type=Path, help="also append one JSON row per draw here")
+    ap.add_argument("--report", type=Path, nargs="+",
+                    help="reprint the tables from --jsonl files instead of running")
     args = ap.parse_args()
+    if args.report:
+        report(args.report)
+        return
     torch.set_num_threads(2)
     model = load_model(None)
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores\n")
@@ -191,6 +196,24 @@ def main() -> None:
                         f"{r['s plain']:.1f} / "
                         f"{r['s geometry only']:.1f} / {r['s learned']:.1f} / "
                         f"{r['s hybrid']:.1f} |", flush=True)
+    summarise(rows)
+
+
+def report(files: list[Path]) -> None:
+    """The per-draw and summary tables from --jsonl rows (Acc@15 / Acc@30 %)."""
+    rows = []
+    print("| set | N | draw | " + " | ".join(METHODS) + " | registered inc / glob / ours |")
+    print("|---|---|---|" + "---|" * (len(METHODS) + 1))
+    for path in files:
+        for line in path.read_text().splitlines():
+            d = json.loads(line)
+            r = {k: ({float(t): a for t, a in v.items()} if isinstance(v, dict) else v)
+                 for k, v in d.items()}
+            rows.append((d["set"], d["n"], r))
+            print(f"| {d['set']} | {d['n']} | {d['draw']} | " + " | ".join(
+                f"{100 * r[m][15.0]:.1f} / {100 * r[m][30.0]:.1f}" for m in METHODS)
+                + f" | {r['reg COLMAP incremental']:.2f} / {r['reg COLMAP global']:.2f} / "
+                f"{r['reg geometry only']:.2f} |")
     summarise(rows)
 
 
