@@ -129,7 +129,9 @@ def test_masks_follow_the_turning_object_not_the_still_background(still_turntabl
     sizes = [(384, 384)] * len(paths)
     rec = reconstruct(paths, sizes, masks=masks)
     assert len(rec.rotations) >= 6
-    assert max(_relative_errors(rec.rotations, truth)) < 4.0  # ~2.6° measured
+    # 2.5–2.6° in most runs, 4.0° once in a full CI run (COLMAP's threaded matching and RANSAC
+    # are not repeatable); the room's answer would be off by up to 70°
+    assert max(_relative_errors(rec.rotations, truth)) < 6.0
     # without masks the still wall outvotes the object: what registers turns < 5° where the
     # object turned up to 70° (or nothing registers, as with some seeds)
     room = reconstruct(paths, sizes)
