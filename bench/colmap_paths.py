@@ -42,6 +42,30 @@ CONFIGS = [  # (mapper, masks, calibrate)
 ]
 
 
+def timed_pipeline(pycolmap, tmp: Path, names: list[str], reader, extraction, mapper: str,
+                   seed: int, calibrate: bool = False) -> tuple[dict, tuple[float, float, float]]:
+    """One shared camera: extraction of tmp/images (masks as `reader` says), exhaustive matching,
+    optionally `calibrate_view_graph`, then the mapper into tmp/sparse -> its reconstructions
+    ({} when mapping fails) and the (extract, match, map) seconds."""
+    db = tmp / "database.db"
+    t0 = time.perf_counter()
+    pycolmap.extract_features(db, tmp / "images", image_names=names,
+                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    t1 = time.perf_counter()
+    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    if calibrate:
+        pycolmap.calibrate_view_graph(db)
+    t2 = time.perf_counter()
+    out = tmp / "sparse"
+    out.mkdir()
+    try:
+        maps = run_mapper(pycolmap, db, tmp / "images", out, mapper, seed)
+    except Exception:  # noqa: BLE001 - a failed reconstruction registers nothing
+        maps = {}
+    return maps, (t1 - t0, t2 - t1, time.perf_counter() - t2)
+
+
 def run_config(photo_set, idx, mapper: str, masks: bool, calibrate: bool, max_size: int,
                seed: int) -> dict:
     """One pycolmap reconstruction of the frames `idx` -> scores, focal and timings."""
@@ -59,29 +83,14 @@ def run_config(photo_set, idx, mapper: str, masks: bool, calibrate: bool, max_si
                 m = read_mask(photo_set.root / "masks" / (Path(n).stem + ".png"))
                 Image.fromarray(((m > MASK_THRESHOLD) * 255).astype(np.uint8)).save(
                     mask_dir / (n + ".png"))
-        db = tmp / "database.db"
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "SIMPLE_RADIAL"
         if masks:
             reader.mask_path = str(mask_dir)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = max_size
-        t0 = time.perf_counter()
-        pycolmap.extract_features(db, images, image_names=names,
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
-        t1 = time.perf_counter()
-        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-        if calibrate:
-            pycolmap.calibrate_view_graph(db)
-        t2 = time.perf_counter()
-        out = tmp / "sparse"
-        out.mkdir()
-        try:
-            maps = run_mapper(pycolmap, db, images, out, mapper, seed)
-        except Exception:  # noqa: BLE001 - a failed reconstruction registers nothing
-            maps = {}
-        t3 = time.perf_counter()
+        maps, (t_extract, t_match, t_map) = timed_pipeline(
+            pycolmap, tmp, names, reader, extraction, mapper, seed, calibrate)
     best, focal = {}, None
     for rec in maps.values():
         posed = {im.name: np.asarray(im.cam_from_world().rotation.matrix(), np.float64)
@@ -92,7 +101,7 @@ def run_config(photo_set, idx, mapper: str, masks: bool, calibrate: bool, max_si
     R_gt = np.stack([photo_set.gt[n].R for n in names])
     acc = pairwise_accuracy(R, R_gt)
     return {"acc15": acc[15.0], "acc30": acc[30.0], "registered": float(ok.mean()),
-            "focal": focal, "extract": t1 - t0, "match": t2 - t1, "map": t3 - t2}
+            "focal": focal, "extract": t_extract, "match": t_match, "map": t_map}
 
 
 def main() -> None:

@@ -58,15 +58,21 @@ PLAIN = {"COLMAP incremental": "incremental", "COLMAP global": "global"}
 CONVENTION = "opencv world-to-camera: x_cam = R @ X_world + t"
 
 
+def _linked(paths: list[Path], images: Path) -> list[str]:
+    """Symlink `paths` into `images` as 000.jpg, 001.png, ... -> those names."""
+    images.mkdir()
+    names = [f"{k:03d}{p.suffix.lower()}" for k, p in enumerate(paths)]
+    for name, p in zip(names, paths, strict=True):
+        (images / name).symlink_to(p.resolve())
+    return names
+
+
 def plain_colmap(paths: list[Path], seed: int = 0) -> dict[str, tuple[np.ndarray, float]]:
     """{mapper: (rotations (identity where unregistered), registered share)} of the plain
     pipeline, both mappers on one extraction and matching."""
     with tempfile.TemporaryDirectory(prefix="relpose-plain-") as tmp:
         images = Path(tmp) / "images"
-        images.mkdir()
-        names = [f"{k:03d}{p.suffix.lower()}" for k, p in enumerate(paths)]
-        for name, p in zip(names, paths, strict=True):
-            (images / name).symlink_to(p.resolve())
+        names = _linked(paths, images)
         regs = run_colmap_mappers(images, Path(tmp), names, seed, tuple(PLAIN.values()))
     out = {}
     for mapper, reg in regs.items():
@@ -120,10 +126,7 @@ def colmap_reference(folder: Path, dst: Path) -> Path | None:
     ps = load_photo_set(folder, box="whole")
     with tempfile.TemporaryDirectory(prefix="relpose-ref-") as tmp:
         images = Path(tmp) / "images"
-        images.mkdir()
-        names = [f"{k:03d}{p.suffix.lower()}" for k, p in enumerate(ps.paths)]
-        for name, p in zip(names, ps.paths, strict=True):
-            (images / name).symlink_to(p.resolve())
+        names = _linked(ps.paths, images)
         reg = run_colmap(images, Path(tmp), names)
     keep = [k for k, name in enumerate(names) if name in reg]
     print(f"{folder}: reference COLMAP registers {len(keep)} of {len(names)} frames")

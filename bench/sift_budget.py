@@ -18,13 +18,13 @@ import json
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed set)
+from colmap_paths import timed_pipeline  # noqa: E402  (extract, match, map, timed)
 
 from relpose_cli.data.folder import keypoint_boxes, load_crops, load_photo_set  # noqa: E402
 from relpose_cli.data.sampling import draws  # noqa: E402
@@ -40,8 +40,8 @@ def run(pycolmap, ps, boxes, size: int, features: int, octave: int):
     pycolmap.set_random_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
-        images, masks, out = tmp_path / "images", tmp_path / "masks", tmp_path / "sparse"
-        for d in (images, masks, out):
+        images, masks = tmp_path / "images", tmp_path / "masks"
+        for d in (images, masks):
             d.mkdir()
         names = [f"{k:03d}{p.suffix.lower()}" for k, p in enumerate(ps.paths)]
         for name, p in zip(names, ps.paths, strict=True):
@@ -54,26 +54,14 @@ def run(pycolmap, ps, boxes, size: int, features: int, octave: int):
         ex.max_image_size = size
         ex.sift.max_num_features = features
         ex.sift.first_octave = octave
-        db = tmp_path / "db.db"
-        t0 = time.perf_counter()
-        pycolmap.extract_features(db, images, image_names=names,
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  extraction_options=ex, device=pycolmap.Device.cpu)
-        t1 = time.perf_counter()
-        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-        t2 = time.perf_counter()
-        try:
-            maps = ce.run_mapper(pycolmap, db, images, out, "global", 0)
-        except Exception:  # noqa: BLE001 - a failed mapping registers nothing
-            maps = {}
-        t3 = time.perf_counter()
+        maps, seconds = timed_pipeline(pycolmap, tmp_path, names, reader, ex, "global", 0)
     best: dict[int, np.ndarray] = {}
     for rec in maps.values():
         posed = {int(im.name[:3]): np.asarray(im.cam_from_world().rotation.matrix())
                  for im in rec.images.values() if im.has_pose}
         if len(posed) > len(best):
             best = posed
-    return best, (t1 - t0, t2 - t1, t3 - t2)
+    return best, seconds
 
 
 def main() -> None:

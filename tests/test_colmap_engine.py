@@ -156,6 +156,14 @@ def test_missing_pycolmap_is_one_warning_and_no_cameras(monkeypatch, caplog, tmp
     assert len([r for r in caplog.records if r.levelno >= logging.WARNING]) == 1
 
 
+def _blank_photos(folder: Path, n: int, side: int) -> list[Path]:
+    """n black side x side PNGs in folder."""
+    paths = [folder / f"{k}.png" for k in range(n)]
+    for p in paths:
+        Image.fromarray(np.zeros((side, side, 3), np.uint8)).save(p)
+    return paths
+
+
 def test_failing_reconstruction_is_one_warning_and_no_cameras(monkeypatch, caplog, tmp_path):
     pycolmap = pytest.importorskip("pycolmap")
 
@@ -163,10 +171,7 @@ def test_failing_reconstruction_is_one_warning_and_no_cameras(monkeypatch, caplo
         raise RuntimeError("database is locked")
 
     monkeypatch.setattr(pycolmap, "extract_features", broken)
-    paths = []
-    for k in range(3):
-        paths.append(tmp_path / f"{k}.png")
-        Image.fromarray(np.zeros((16, 16, 3), np.uint8)).save(paths[-1])
+    paths = _blank_photos(tmp_path, 3, 16)
     with caplog.at_level(logging.WARNING, logger="relpose"):
         rec = reconstruct(paths, [(16, 16)] * 3)
     assert rec.rotations == {}
@@ -244,10 +249,7 @@ def test_reconstruct_hands_colmap_the_masks(monkeypatch, tmp_path):
         raise RuntimeError("stop here")
 
     monkeypatch.setattr(pycolmap, "extract_features", capture)
-    paths = []
-    for k in range(2):
-        paths.append(tmp_path / f"{k}.png")
-        Image.fromarray(np.zeros((50, 50, 3), np.uint8)).save(paths[-1])
+    paths = _blank_photos(tmp_path, 2, 50)
     obj = np.zeros((50, 50), bool)
     obj[20:30, 20:30] = True
     rec = reconstruct(paths, [(50, 50)] * 2, [None, (0, 0, 10, 10)], masks=[obj, None])

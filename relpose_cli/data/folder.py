@@ -201,10 +201,8 @@ def _mask_frame(mask_size: tuple[int, int], size: tuple[int, int], orient: int,
     raise RelposeError(f"mask {what} is {mw}x{mh} but {name} is {w}x{h}")
 
 
-def _mask_boxes(folder: Path, names: list[str], sizes, orients,
-                files: list[Path] | None = None) -> list[Box]:
-    if files is None:
-        files = _mask_files(folder, names)
+def _mask_boxes(files: list[Path], names: list[str], sizes, orients) -> list[Box]:
+    """The object box of each mask file in its photo's displayed pixels."""
     boxes = []
     for name, mpath, (w, h), orient in zip(names, files, sizes, orients, strict=True):
         mask = read_mask(mpath)
@@ -354,7 +352,7 @@ def load_photo_set(
         sources = ["bboxes"] * len(paths)
     elif masks is not None:
         mask_paths = _mask_files(Path(masks), names)
-        boxes = _mask_boxes(Path(masks), names, sizes, orients, mask_paths)
+        boxes = _mask_boxes(mask_paths, names, sizes, orients)
         logger.info("boxes from masks in %s", masks)
         sources = ["masks"] * len(paths)
     elif box == "auto":

@@ -28,11 +28,11 @@ from relpose_cli.data.images import MASK_THRESHOLD
 from relpose_cli.log import logger
 
 MAPPERS = ("global", "incremental")
-MAX_IMAGE_SIZE = 1600  # SIFT on at most this many pixels on the long side
-# COLMAP's own SIFT settings otherwise (first octave -1, 8192 features): reading large photos at
-# 1000 px without the upsampled octave was as accurate on 1000-px gold_cape at a fifth of the
-# time, but registered 0 instead of 5 of 5 CO3D frames (1275 px) and fewer of the 512-px renders
-# (bench/sift_budget.py, RESULTS.md), so accuracy keeps the defaults.
+# SIFT on at most this many pixels on the long side, COLMAP's SIFT settings otherwise (first
+# octave -1, 8192 features): reading large photos at 1000 px without the upsampled octave was as
+# accurate on 1000-px gold_cape at a fifth of the time, but registered 0 instead of 5 of 5 CO3D
+# frames (1275 px) and fewer of the 512-px renders (bench/sift_budget.py, RESULTS.md).
+MAX_IMAGE_SIZE = 1600
 # Object masks are shrunk by 2% of the long side: keypoints on the silhouette see the background
 # too, which stands still on a turntable and pulls towards the room (bench/turntable_still.py).
 MASK_MARGIN = -0.02
