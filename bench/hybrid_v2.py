@@ -36,8 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed set)
 
 from relpose_cli.data.folder import (  # noqa: E402
-    keypoint_boxes,
-    keypoint_masks,
+    keypoint_region,
     load_crops,
     load_photo_set,
 )
@@ -102,8 +101,8 @@ def run_draw(src, idx, model) -> dict:
             R, share = plain[mapper]
             out[name], out[f"reg {name}"] = pairwise_accuracy(R, R_gt), share
         t0 = time.perf_counter()
-        recon = reconstruct(ps.paths, ps.sizes, keypoint_boxes(ps, crops), ps.orientations,
-                            masks=keypoint_masks(ps))  # as `relpose solve` (no EXIF focal here)
+        boxes, masks = keypoint_region(ps, crops)  # as `relpose solve` (no EXIF focal here)
+        recon = reconstruct(ps.paths, ps.sizes, boxes, ps.orientations, masks=masks)
         t1 = time.perf_counter()
         with torch.no_grad():
             learned = estimate_rotations(model, images).rotations.numpy()

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed set)
 from colmap_paths import timed_pipeline  # noqa: E402  (extract, match, map, timed)
 
-from relpose_cli.data.folder import keypoint_boxes, load_crops, load_photo_set  # noqa: E402
+from relpose_cli.data.folder import crop_boxes, load_crops, load_photo_set  # noqa: E402
 from relpose_cli.data.sampling import draws  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
 from relpose_cli.inference.pipeline import pairwise_accuracy  # noqa: E402
@@ -82,7 +82,7 @@ def main() -> None:
                     if (src.root / "bboxes.json").is_file():
                         (sub / "bboxes.json").symlink_to((src.root / "bboxes.json").resolve())
                     ps = load_photo_set(sub, box="auto")
-                    boxes = keypoint_boxes(ps, load_crops(ps, 224))
+                    boxes = crop_boxes(ps, load_crops(ps, 224))
                     R_gt = np.stack([ps.gt[name].R for name in ps.names])
                     for size, features, octave in BUDGETS:
                         reg, (te, tm, tmap) = run(pycolmap, ps, boxes, size, features, octave)

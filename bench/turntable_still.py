@@ -9,8 +9,9 @@ alpha, cameras_gt.json with R the camera rotation in the object frame, OpenCV wo
 through the same `load_photo_set` path `relpose solve` uses:
 
     whole  whole images (no boxes, no masks);
-    box    the square crop boxes of the mask boxes (`folder.keypoint_boxes`, today's path);
-    mask   the object masks (`folder.keypoint_masks`), grown or shrunk by `--margins`
+    box    the square crop boxes of the mask boxes (`folder.crop_boxes`);
+    mask   the object masks (`PhotoSet.mask_paths`, what `folder.keypoint_region` gives on a
+           still background), grown or shrunk by `--margins`
            (default `colmap_engine.MASK_MARGIN`, a 2% shrink);
 
 and scores the ordered pairs of registered images (relative rotations R_j R_i^T against the
@@ -170,7 +171,7 @@ def score(rotations: dict[int, np.ndarray], truth: list[np.ndarray]) -> dict[str
 
 def solve(folder: Path, n: int, mode: str, margin: float, seed: int) -> dict:
     """Reconstruct n evenly spaced photos of a posed folder with masks one way -> scores."""
-    from relpose_cli.data.folder import keypoint_boxes, keypoint_masks, load_crops, load_photo_set
+    from relpose_cli.data.folder import crop_boxes, load_crops, load_photo_set
     from relpose_cli.inference.colmap_engine import reconstruct
 
     ps = load_photo_set(folder)  # finds masks/ and takes the boxes from them, as `solve` does
@@ -180,9 +181,9 @@ def solve(folder: Path, n: int, mode: str, margin: float, seed: int) -> dict:
     boxes = masks = None
     if mode == "box":
         crops = load_crops(ps, 64)
-        boxes = [keypoint_boxes(ps, crops)[k] for k in keep]
+        boxes = [crop_boxes(ps, crops)[k] for k in keep]
     elif mode == "mask":
-        masks = [keypoint_masks(ps)[k] for k in keep]
+        masks = [ps.mask_paths[k] for k in keep]
     t0 = time.perf_counter()
     rec = reconstruct(paths, sizes, boxes, [ps.orientations[k] for k in keep], seed=seed,
                       masks=masks, mask_margin=margin)

@@ -37,8 +37,8 @@ def test_no_common_background_says_nothing(tmp_path):
     assert not still_background(paths, [(128, 128)] * 2, [whole, whole])
 
 
-def test_keypoint_masks_only_on_a_still_background(tmp_path):
-    from relpose_cli.data.folder import keypoint_masks, load_photo_set
+def test_keypoints_on_the_object_only_on_a_still_background(tmp_path):
+    from relpose_cli.data.folder import keypoint_region, load_crops, load_photo_set
 
     for still in (True, False):
         root = tmp_path / str(still)
@@ -48,8 +48,10 @@ def test_keypoint_masks_only_on_a_still_background(tmp_path):
         mask[40:88, 40:88] = 255
         for k in range(4):
             Image.fromarray(mask).save(root / "masks" / f"{k}.png")
-        masks = keypoint_masks(load_photo_set(root))
+        ps = load_photo_set(root)
+        boxes, masks = keypoint_region(ps, load_crops(ps, 64))
         if still:
             assert masks is not None and [m.name for m in masks] == [f"{k}.png" for k in range(4)]
-        else:
-            assert masks is None
+            assert boxes is not None and len(boxes) == 4
+        else:  # a walk around: the whole photos
+            assert boxes is None and masks is None

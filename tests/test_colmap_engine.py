@@ -10,7 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
-from relpose_cli.data.folder import displayed_mask, keypoint_masks, load_photo_set
+from relpose_cli.data.folder import displayed_mask, keypoint_region, load_crops, load_photo_set
 from relpose_cli.data.images import mask_box, orient_box
 from relpose_cli.geometry.rotations import random_rotations
 from relpose_cli.inference.colmap_engine import (
@@ -187,6 +187,13 @@ def _disc_grown(fg: np.ndarray, radius: float) -> np.ndarray:
     return (d2 <= radius**2).any(-1)
 
 
+def test_sift_upsamples_only_small_photos():
+    from relpose_cli.inference.colmap_engine import first_octave
+
+    assert first_octave([(512, 512)]) == -1 and first_octave([(1000, 1000), (960, 540)]) == -1
+    assert first_octave([(716, 1275)]) == 0 and first_octave([(1064, 1892)]) == 0
+
+
 def test_grow_mask_is_a_disc_of_the_margin():
     m = np.zeros((50, 40), np.float32)
     m[20:30, 15:22] = 1.0
@@ -269,10 +276,10 @@ def test_photo_set_keeps_its_mask_files(tmp_path):
         Image.fromarray(m).save(d / "masks" / f"{k}.png")
     ps = load_photo_set(d)
     assert ps.mask_paths == [d / "masks" / "0.png", d / "masks" / "1.png"]
-    assert keypoint_masks(ps) == ps.mask_paths
+    assert keypoint_region(ps, load_crops(ps, 32))[1] == ps.mask_paths  # flat: a still background
     (d / "bboxes.json").write_text("[[0, 0, 10, 10], [0, 0, 10, 10]]")  # boxes win over masks
     ps = load_photo_set(d)
-    assert ps.mask_paths == [] and keypoint_masks(ps) is None
+    assert ps.mask_paths == [] and keypoint_region(ps, load_crops(ps, 32))[1] is None
 
 
 @pytest.fixture(scope="module")

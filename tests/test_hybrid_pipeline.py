@@ -118,6 +118,23 @@ def test_hybrid_keeps_the_registered_cameras_and_places_the_rest(model):
     assert relative_rotation_errors(res.rotations[:3], TRUTH[:3]).max() < 1e-6
     assert torch.allclose(res.rotations[0], torch.eye(3, dtype=res.rotations.dtype))
 
+def test_hybrid_with_every_image_registered_is_colmaps_cameras_without_a_learned_solve(
+        model, monkeypatch):
+    images = _images()
+    recon = Reconstruction({k: TRUTH[k] for k in range(4)}, 500.0)
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("the learned solve ran although every image is registered")
+
+    monkeypatch.setattr(pl, "solve_on", no_solve)
+    with torch.no_grad():
+        res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, **TABLE)
+    assert res.settings["colmap_used"] and res.settings["new"] == []
+    assert res.settings["method"] == "coordinate-ascent"
+    assert relative_rotation_errors(res.rotations, TRUTH[:4]).max() < 1e-6
+    assert res.confidence.shape == (4,)
+
+
 
 def test_geometry_only_gauges_on_the_first_registered_camera(caplog):
     recon = Reconstruction({1: TRUTH[1], 3: TRUTH[3]}, None)

@@ -64,18 +64,18 @@ def known_focal(photo_set, focal: float | None) -> tuple[np.ndarray | None, str]
 
 
 def _reconstruction(photo_set, crops, prior: np.ndarray | None, seed: int, bar):
-    """pycolmap's reconstruction of the photos: keypoints inside the object boxes (on the masks
-    when the background stands still), the shared camera started at a known focal."""
-    from relpose_cli.data.folder import keypoint_boxes, keypoint_masks
+    """pycolmap's reconstruction of the photos: keypoints on the whole photos (on the object
+    only when the background stands still), the shared camera started at a known focal."""
+    from relpose_cli.data.folder import keypoint_region
     from relpose_cli.inference.colmap_engine import reconstruct
 
     task = bar.add_task("COLMAP reconstruction", total=None)
     start = None  # one shared camera takes one focal: a known one when the photos agree on it
     if prior is not None and np.ptp(prior) <= 0.01 * np.median(prior):
         start = float(np.median(prior))
-    recon = reconstruct(photo_set.paths, photo_set.sizes, keypoint_boxes(photo_set, crops),
-                        photo_set.orientations, seed=seed, masks=keypoint_masks(photo_set),
-                        focal=start)
+    boxes, masks = keypoint_region(photo_set, crops)
+    recon = reconstruct(photo_set.paths, photo_set.sizes, boxes, photo_set.orientations,
+                        seed=seed, masks=masks, focal=start)
     bar.update(task, total=1, completed=1)
     return recon
 

@@ -385,29 +385,33 @@ def thumbnail(path: str | Path, max_side: int = 128) -> np.ndarray:
     return np.asarray(img)
 
 
-def keypoint_boxes(photo_set: PhotoSet, crops: list[Crop]) -> list[Box | None] | None:
-    """Where feature matching should look: each crop's square box for photos that have an
-    object box, None (the whole photo) for the others; None when no photo has one."""
+def crop_boxes(photo_set: PhotoSet, crops: list[Crop]) -> list[Box | None] | None:
+    """Each crop's square box for photos that have an object box, None (the whole photo) for
+    the others; None when no photo has one."""
     if photo_set.boxes is None or all(b is None for b in photo_set.boxes):
         return None
     return [c.box if b is not None else None
             for c, b in zip(crops, photo_set.boxes, strict=True)]
 
 
-def keypoint_masks(photo_set: PhotoSet) -> list[Path | None] | None:
-    """The object mask file of each photo for feature matching (`colmap_engine.reconstruct`'s
-    `masks`, None for photos without one) when the set has masks and its background stands
-    still (`background.still_background`: a turntable, where features off the object would give
-    the room's rotation); None otherwise, so matching uses the boxes (on a walk around the
-    object, the moving background helps)."""
+def keypoint_region(photo_set: PhotoSet, crops: list[Crop]
+                    ) -> tuple[list[Box | None] | None, list[Path | None] | None]:
+    """Where COLMAP looks for keypoints: (boxes, masks) for `colmap_engine.reconstruct`.
+
+    On a walk around the object (the usual capture) the whole photos (None, None): the
+    background is part of the same rigid scene, and on the real sets (posed/gold_cape, the CO3D
+    frames) it registered as many images as the object boxes or more, one more CO3D draw
+    (bench/feature_region.py). When the background stands still (`background.still_background`:
+    a turntable, where features off the object give the room's rotation) the object only: its
+    masks where the set has them (None for photos without one), and each crop's square box."""
     from relpose_cli.data.background import still_background
 
-    if not photo_set.mask_paths or all(m is None for m in photo_set.mask_paths):
-        return None
-    if not still_background(photo_set.paths, photo_set.sizes, photo_set.boxes):
-        return None
-    logger.info("the background stands still (a turntable): features on the object masks only")
-    return list(photo_set.mask_paths)
+    boxes = crop_boxes(photo_set, crops)
+    if boxes is None or not still_background(photo_set.paths, photo_set.sizes, photo_set.boxes):
+        return None, None
+    logger.info("the background stands still (a turntable): features on the object only")
+    has_masks = photo_set.mask_paths and any(m is not None for m in photo_set.mask_paths)
+    return boxes, (list(photo_set.mask_paths) if has_masks else None)
 
 
 def image_boxes(photo_set: PhotoSet) -> list[tuple[list[float], str]]:

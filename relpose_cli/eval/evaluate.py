@@ -398,11 +398,14 @@ def merge_results(results: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def reconstruct_frames(frames: list[np.ndarray], boxes: np.ndarray | None, seed: int = 0):
-    """`colmap_engine.reconstruct` of in-memory frames (written as PNGs to a temporary folder)."""
+    """`colmap_engine.reconstruct` of in-memory frames (written as PNGs to a temporary folder),
+    keypoints where `relpose solve` takes them: inside the boxes only when the background
+    stands still (`folder.keypoint_region`)."""
     import tempfile
 
     from PIL import Image
 
+    from relpose_cli.data.background import still_background
     from relpose_cli.inference.colmap_engine import reconstruct
 
     with tempfile.TemporaryDirectory(prefix="relpose-eval-") as tmp:
@@ -411,6 +414,8 @@ def reconstruct_frames(frames: list[np.ndarray], boxes: np.ndarray | None, seed:
             paths.append(Path(tmp) / f"{k:03d}.png")
             Image.fromarray(frame).save(paths[-1])
         sizes = [(f.shape[1], f.shape[0]) for f in frames]
+        if boxes is not None and not still_background(paths, sizes, list(boxes)):
+            boxes = None
         return reconstruct(paths, sizes, None if boxes is None else list(boxes), seed=seed)
 
 

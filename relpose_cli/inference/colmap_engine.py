@@ -28,11 +28,19 @@ from relpose_cli.data.images import MASK_THRESHOLD
 from relpose_cli.log import logger
 
 MAPPERS = ("global", "incremental")
-# SIFT on at most this many pixels on the long side, COLMAP's SIFT settings otherwise (first
-# octave -1, 8192 features): reading large photos at 1000 px without the upsampled octave was as
-# accurate on 1000-px gold_cape at a fifth of the time, but registered 0 instead of 5 of 5 CO3D
-# frames (1275 px) and fewer of the 512-px renders (bench/sift_budget.py, RESULTS.md).
+# SIFT on at most this many pixels on the long side, 8192 features, and COLMAP's upsampled first
+# octave only for photos whose long side (so capped) is under UPSAMPLE_BELOW: the upsampled
+# octave is what registers the 512-px renders and the 1000-px gold_cape photos, while on the CO3D
+# frames (1265-1892 px) first octave 0 registered as many images or more at a third of the time
+# (bench/sift_budget.py, bench/feature_region.py, RESULTS.md).
 MAX_IMAGE_SIZE = 1600
+MAX_FEATURES = 8192
+UPSAMPLE_BELOW = 1200
+FIRST_OCTAVE: int | None = None  # None: by the photos' size, as above; a bench may force one
+# RANSAC trials of the two-view verification (COLMAP's cap is 10,000). With one shared camera
+# its verification of 20 gold_cape photos took 26 s, 2.4x the same photos with a camera each,
+# mostly on pairs that fail; 2,500 kept all 19 verified pairs in 7 s, 1,000 lost 2.
+VERIFY_TRIALS = 2500
 # Object masks are shrunk by 2% of the long side: keypoints on the silhouette see the background
 # too, which stands still on a turntable and pulls towards the room (bench/turntable_still.py).
 MASK_MARGIN = -0.02
@@ -65,6 +73,15 @@ def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
     opts.random_seed = seed
     opts.num_threads = 1
     return pycolmap.incremental_mapping(database, images, out, options=opts)
+
+
+def first_octave(sizes: Sequence[tuple[int, int]]) -> int:
+    """COLMAP's SIFT first octave for photos of `sizes`: -1 (upsampled once) when the longest
+    long side, capped at MAX_IMAGE_SIZE, is under UPSAMPLE_BELOW, else 0."""
+    if FIRST_OCTAVE is not None:
+        return FIRST_OCTAVE
+    longest = min(max(max(s) for s in sizes), MAX_IMAGE_SIZE)
+    return -1 if longest < UPSAMPLE_BELOW else 0
 
 
 def grow_mask(mask: np.ndarray, margin: float = MASK_MARGIN) -> np.ndarray:
@@ -186,6 +203,8 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             reader.mask_path = str(mask_dir)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = MAX_IMAGE_SIZE
+        extraction.sift.max_num_features = MAX_FEATURES
+        extraction.sift.first_octave = first_octave(sizes)
         shared = len(set(map(tuple, sizes))) == 1  # one camera needs one image size
         if focal is not None and shared:
             w, h = sizes[0]
@@ -197,7 +216,10 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             pycolmap.extract_features(db, images, image_names=names, camera_mode=mode,
                                       reader_options=reader, extraction_options=extraction,
                                       device=pycolmap.Device.cpu)
-            pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+            verification = pycolmap.TwoViewGeometryOptions()
+            verification.ransac.max_num_trials = VERIFY_TRIALS
+            pycolmap.match_exhaustive(db, verification_options=verification,
+                                      device=pycolmap.Device.cpu)
             if focal is None and shared:
                 calibrated = calibrate_focal(pycolmap, db, seed=seed)
             maps = run_mapper(pycolmap, db, images, out, mapper, seed)

@@ -153,8 +153,15 @@ def solve_on(
             scorer, init, iterations=200 if iterations is None else iterations,
             progress=_task(progress, "iterations"),
         )
+    settings = _settings(scorer, method, faithful, seed, iterations, samples)
+    return SolveResult(res.rotations, res.confidence, res.history, scorer.table, settings)
+
+
+def _settings(scorer: ModelScorer, method: str, faithful: bool, seed: int,
+              iterations: int | None, samples: int | None) -> dict:
+    """The solver settings a SolveResult reports (cams.json's `solver`)."""
     table = scorer.table
-    settings = {
+    return {
         "method": method,
         "faithful": faithful,
         "seed": seed,
@@ -164,7 +171,6 @@ def solve_on(
         "grid_level": _level_of(table.grid.shape[0]),
         "geometry": "off",
     }
-    return SolveResult(res.rotations, res.confidence, res.history, table, settings)
 
 
 def _level_of(size: int) -> int | None:
@@ -235,15 +241,19 @@ def colmap_hybrid_rotations(
         raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     n = images.shape[0]
     scorer = build_scorer(model, images, faithful, progress=progress, **table_opts)
-    learned = solve_on(scorer, method, seed, iterations, samples, faithful, progress)
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
              "colmap_registered": len(registered)}
+    new = [k for k in range(n) if k not in registered]
+    if len(registered) < MIN_REGISTERED or new:
+        learned = solve_on(scorer, method, seed, iterations, samples, faithful, progress)
+        settings = learned.settings
+    else:  # every image registered: the learned solve would be thrown away
+        settings = _settings(scorer, method, faithful, seed, iterations, samples)
     if len(registered) < MIN_REGISTERED:
         learned.settings.update(extra, colmap_used=False)
         return learned
-    new = [k for k in range(n) if k not in registered]
     if new:
         R_learned = learned.rotations.double()
         keys = sorted(registered)
@@ -259,7 +269,7 @@ def colmap_hybrid_rotations(
     with torch.no_grad():
         history = [float(joint_score(scorer, R))]
     R = regauge(R)
-    settings = {**learned.settings, "new": new, **extra, "colmap_used": True}
+    settings = {**settings, "new": new, **extra, "colmap_used": True}
     return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)
 
 
