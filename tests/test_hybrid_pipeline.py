@@ -16,6 +16,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from relpose_cli.cli.app import app
+from relpose_cli.errors import RelposeError
 from relpose_cli.eval.metrics import relative_rotation_errors
 from relpose_cli.export.json_io import read_cameras
 from relpose_cli.geometry.rotations import random_rotations
@@ -293,3 +294,15 @@ def test_load_models_skips_the_network_for_geometry_only(monkeypatch):
     monkeypatch.setattr(w, "load_model", lambda path=None: "net")
     assert eval_cmd._load_models(("geometry-only",), None, None) == (None, None)
     assert eval_cmd._load_models(("hybrid",), None, None) == ("net", None)
+
+
+def test_reconstruction_beside_the_table_returns_both_and_reraises_its_error():
+    from relpose_cli.cli.solve_cmd import _beside
+
+    assert _beside(lambda: "colmap", lambda: "table") == ("colmap", "table")
+
+    def fails():
+        raise RelposeError("broken")
+
+    with pytest.raises(RelposeError, match="broken"):
+        _beside(fails, lambda: "table")

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, TypeVar
 
 import numpy as np
 import torch
@@ -17,6 +19,8 @@ from relpose_cli.inference.solvers import METHODS
 
 GEOMETRY_CROP = 32  # crop size under --geometry only (no network looks at the crops)
 GEOMETRY_MODES = ("auto", "off", "only")
+T = TypeVar("T")
+U = TypeVar("U")
 
 
 def _check_parent(path: Path | None, what: str) -> None:
@@ -78,6 +82,26 @@ def _reconstruction(photo_set, crops, prior: np.ndarray | None, seed: int, bar):
                         seed=seed, masks=masks, focal=start)
     bar.update(task, total=1, completed=1)
     return recon
+
+
+def _beside(work: Callable[[], T], other: Callable[[], U]) -> tuple[T, U]:
+    """(work(), other()) with `work` in a daemon thread while `other` runs here. pycolmap
+    releases the GIL, so the reconstruction and the model's pairwise table share the cores."""
+    done: dict[str, object] = {}
+
+    def run() -> None:
+        try:
+            done["value"] = work()
+        except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
+            done["error"] = e
+
+    thread = threading.Thread(target=run, name="colmap", daemon=True)
+    thread.start()
+    mine = other()
+    thread.join()
+    if "error" in done:
+        raise done["error"]  # type: ignore[misc]
+    return done["value"], mine  # type: ignore[return-value]
 
 
 def _final_focal(photo_set, recon, prior: np.ndarray | None, source: str
@@ -196,8 +220,9 @@ def command(
     ] = None,
     geometry: Annotated[
         str,
-        typer.Option(help="auto = pycolmap's reconstruction of the photos (features inside the "
-                     "object boxes or masks): the cameras it registers are kept and the learned "
+        typer.Option(help="auto = pycolmap's reconstruction of the photos (features on the "
+                     "whole photos, on the object only when the background stands still): the "
+                     "cameras it registers are kept and the learned "
                      "energies place the rest (learned only where it registers fewer than 3); "
                      "off = learned only; only = the reconstruction alone (no model; images it "
                      "leaves out keep the identity)."),
@@ -211,6 +236,7 @@ def command(
     from relpose_cli.export.json_io import read_cameras, write_cameras
     from relpose_cli.geometry.cameras import Cameras
     from relpose_cli.inference.pipeline import (
+        build_scorer,
         colmap_hybrid_rotations,
         colmap_only_rotations,
         estimate_rotations,
@@ -248,12 +274,16 @@ def command(
 
     with progress(quiet) as bar:
         recon = None
-        if old is None and geometry != "off":
+        if old is None and geometry == "auto":
+            recon, scorer = _beside(
+                lambda: _reconstruction(photo_set, crops, prior, seed, bar),
+                lambda: build_scorer(model, images, faithful, grid_level,
+                                     solve_opts.get("coarse_level", -1), progress=bar))
+            res = colmap_hybrid_rotations(model, images, recon, progress=bar, scorer=scorer,
+                                          **solve_opts)
+        elif geometry == "only":
             recon = _reconstruction(photo_set, crops, prior, seed, bar)
-        if geometry == "only":
             res = colmap_only_rotations(recon, len(photo_set))
-        elif old is None and recon is not None:
-            res = colmap_hybrid_rotations(model, images, recon, progress=bar, **solve_opts)
         elif old is None:
             res = estimate_rotations(model, images, progress=bar, **solve_opts)
         else:

@@ -224,10 +224,11 @@ def colmap_hybrid_rotations(
     iterations: int | None = None,
     samples: int | None = None,
     faithful: bool = False,
+    scorer: ModelScorer | None = None,
     **table_opts,
 ) -> SolveResult:
     """Hybrid v2 (`relpose solve`'s default): COLMAP's cameras kept, the learned energies place
-    the rest.
+    the rest. scorer: the images' `build_scorer` when it is already built (table_opts unused).
 
     recon: a `colmap_engine.Reconstruction` of the same N images. The learned solve is
     `estimate_rotations` with the same arguments; with fewer than MIN_REGISTERED registered
@@ -240,7 +241,8 @@ def colmap_hybrid_rotations(
     if method not in METHODS:
         raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     n = images.shape[0]
-    scorer = build_scorer(model, images, faithful, progress=progress, **table_opts)
+    if scorer is None:
+        scorer = build_scorer(model, images, faithful, progress=progress, **table_opts)
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
