@@ -6,7 +6,7 @@ temporary folder of symlinks (with the set's masks/ or bboxes.json when it has t
   whole images, one camera per image, SIFT, exhaustive matching, the incremental or the global
   mapper); images it does not register get the identity (the paper's rule);
 - geometry only: our reconstruction (`inference/colmap_engine.py`: one shared camera, features
-  on the object only, global mapper), identity for the rest (`--geometry only`);
+  where `folder.keypoint_region` says, global mapper), identity for the rest (`--geometry only`);
 - learned alone: `estimate_rotations` (`--geometry off`);
 - hybrid v2: our reconstruction's cameras kept where it registered at least MIN_REGISTERED
   images, the learned energies placing the rest (`--geometry auto`, the default).

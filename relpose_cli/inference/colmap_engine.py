@@ -218,6 +218,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
                                       device=pycolmap.Device.cpu)
             verification = pycolmap.TwoViewGeometryOptions()
             verification.ransac.max_num_trials = VERIFY_TRIALS
+            verification.ransac.random_seed = seed  # its default (-1) draws a new seed per run
             pycolmap.match_exhaustive(db, verification_options=verification,
                                       device=pycolmap.Device.cpu)
             if focal is None and shared:
