@@ -26,11 +26,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed set)
-from hybrid_v2 import colmap_reference  # noqa: E402  (COLMAP-from-all-frames reference)
+from hybrid_v2 import cells, subset_photo_set  # noqa: E402  (the benches' cells and subsets)
 
-from relpose_cli.data.folder import crop_boxes, load_crops, load_photo_set  # noqa: E402
-from relpose_cli.data.sampling import draws  # noqa: E402
+from relpose_cli.data.folder import crop_boxes, load_crops  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
 from relpose_cli.inference.pipeline import pairwise_accuracy  # noqa: E402
 
@@ -66,39 +64,21 @@ def main() -> None:
     print("| set | N | draw | " + " | ".join(f"{r} {f}/{o}" for r, f, o in CONFIGS)
           + " |  (registered, Acc@30, seconds)")
     print("|---|---|---|" + "---|" * len(CONFIGS))
-    with tempfile.TemporaryDirectory(prefix="relpose-region-") as refs:
-        for f_idx, folder in enumerate(args.folders):
-            root = folder
-            if args.reference == "colmap":
-                root = colmap_reference(folder, Path(refs) / str(f_idx))
-                if root is None:
-                    continue
-            src = load_photo_set(root)
-            label_set = "/".join(folder.parts[-2:])
-            for n in (int(v) for v in args.ns.split(",")):
-                if n > len(src):
-                    continue
-                for label, idx in draws(len(src), n, args.draws, 0):
-                    with tempfile.TemporaryDirectory() as tmp:
-                        sub = Path(tmp) / "set"
-                        _link_set(src, idx, sub, with_masks=(src.root / "masks").is_dir())
-                        if (src.root / "bboxes.json").is_file():
-                            (sub / "bboxes.json").symlink_to((src.root / "bboxes.json").resolve())
-                        ps = load_photo_set(sub, box="auto")
-                        boxes = crop_boxes(ps, load_crops(ps, 224))
-                        cells = []
-                        for region, features, octave in CONFIGS:
-                            r = run(ps, boxes, region, features, octave)
-                            cells.append(f"{r['registered']:.2f} {r['acc30']:.2f} {r['s']:.0f}")
-                            if args.jsonl:
-                                with args.jsonl.open("a") as fh:
-                                    fh.write(json.dumps({
-                                        "set": label_set, "n": n, "draw": label,
-                                        "region": region, "features": features,
-                                        "octave": octave, **r}) + "\n")
-                    print(f"| {label_set} | {n} | {label} | " + " | ".join(cells) + " |",
-                          flush=True)
-
+    for label_set, n, label, src, idx in cells(args.folders, args.ns, args.draws,
+                                               reference=args.reference):
+        with tempfile.TemporaryDirectory() as tmp:
+            ps = subset_photo_set(src, idx, Path(tmp) / "set")
+            boxes = crop_boxes(ps, load_crops(ps, 224))
+            row = []
+            for region, features, octave in CONFIGS:
+                r = run(ps, boxes, region, features, octave)
+                row.append(f"{r['registered']:.2f} {r['acc30']:.2f} {r['s']:.0f}")
+                if args.jsonl:
+                    with args.jsonl.open("a") as fh:
+                        fh.write(json.dumps({
+                            "set": label_set, "n": n, "draw": label, "region": region,
+                            "features": features, "octave": octave, **r}) + "\n")
+        print(f"| {label_set} | {n} | {label} | " + " | ".join(row) + " |", flush=True)
 
 if __name__ == "__main__":
     main()

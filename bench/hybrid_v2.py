@@ -83,14 +83,40 @@ def plain_colmap(paths: list[Path], seed: int = 0) -> dict[str, tuple[np.ndarray
     return out
 
 
+def subset_photo_set(src, idx, folder: Path):
+    """The photos `idx` of `src` linked into `folder` (with their masks, bboxes.json and
+    cameras_gt.json), loaded as `relpose solve` loads a folder."""
+    _link_set(src, idx, folder, with_masks=(src.root / "masks").is_dir())
+    if (src.root / "bboxes.json").is_file():  # a mapping by name fits any subset
+        (folder / "bboxes.json").symlink_to((src.root / "bboxes.json").resolve())
+    return load_photo_set(folder, box="auto")
+
+
+def cells(folders: list[Path], ns: str, n_draws: int, seed: int = 0, reference: str = "gt"):
+    """(set label, N, draw label, photo set, frame indices) of every cell of the benches: each
+    folder (or, with reference "colmap", the frames plain COLMAP registers from all of them,
+    `colmap_reference`), each N of the comma-separated `ns` it has enough frames for, uniform
+    then `n_draws` random draws."""
+    with tempfile.TemporaryDirectory(prefix="relpose-refs-") as refs:
+        for f_idx, folder in enumerate(folders):
+            root = folder
+            if reference == "colmap":
+                root = colmap_reference(folder, Path(refs) / str(f_idx))
+                if root is None:
+                    continue
+            src = load_photo_set(root)
+            label_set = "/".join(folder.parts[-2:])
+            for n in (int(v) for v in ns.split(",")):
+                if n > len(src):
+                    continue
+                for label, idx in draws(len(src), n, n_draws, seed):
+                    yield label_set, n, label, src, idx
+
+
 def run_draw(src, idx, model) -> dict:
     out: dict = {}
     with tempfile.TemporaryDirectory(prefix="relpose-hybrid-v2-") as tmp:
-        folder = Path(tmp) / "set"
-        _link_set(src, idx, folder, with_masks=(src.root / "masks").is_dir())
-        if (src.root / "bboxes.json").is_file():  # a mapping by name fits any subset
-            (folder / "bboxes.json").symlink_to((src.root / "bboxes.json").resolve())
-        ps = load_photo_set(folder, box="auto")
+        ps = subset_photo_set(src, idx, Path(tmp) / "set")
         crops = load_crops(ps, model.image_size)
         images = to_tensor([c.image for c in crops])
         R_gt = np.stack([ps.gt[n].R for n in ps.names])
@@ -170,34 +196,23 @@ def main() -> None:
           + " | registered inc / glob / ours | focal | s plain COLMAP / ours / learned / hybrid |")
     print("|---|---|---|" + "---|" * (len(METHODS) + 3))
     rows = []
-    with tempfile.TemporaryDirectory(prefix="relpose-refs-") as refs:
-        for f_idx, folder in enumerate(args.folders):
-            root = folder
-            if args.reference == "colmap":
-                root = colmap_reference(folder, Path(refs) / str(f_idx))
-                if root is None:
-                    continue
-            src = load_photo_set(root)
-            label_set = "/".join(folder.parts[-2:])
-            for n in (int(v) for v in args.ns.split(",")):
-                if n > len(src):
-                    continue
-                for label, idx in draws(len(src), n, args.draws, args.seed):
-                    r = run_draw(src, idx, model)
-                    rows.append((label_set, n, r))
-                    if args.jsonl:
-                        with args.jsonl.open("a") as fh:
-                            fh.write(json.dumps({"set": label_set, "n": n, "draw": label, **{
-                                k: ({str(t): a for t, a in v.items()} if isinstance(v, dict)
-                                    else v) for k, v in r.items()}}) + "\n")
-                    focal = f"{r['focal']:.0f}" if r["focal"] else "–"
-                    print(f"| {label_set} | {n} | {label} | " + " | ".join(
-                        f"{100 * r[m][15.0]:.1f} / {100 * r[m][30.0]:.1f}" for m in METHODS)
-                        + f" | {r['reg COLMAP incremental']:.2f} / {r['reg COLMAP global']:.2f}"
-                        f" / {r['reg geometry only']:.2f} | {focal} | "
-                        f"{r['s plain']:.1f} / "
-                        f"{r['s geometry only']:.1f} / {r['s learned']:.1f} / "
-                        f"{r['s hybrid']:.1f} |", flush=True)
+    for label_set, n, label, src, idx in cells(args.folders, args.ns, args.draws, args.seed,
+                                               args.reference):
+        r = run_draw(src, idx, model)
+        rows.append((label_set, n, r))
+        if args.jsonl:
+            with args.jsonl.open("a") as fh:
+                fh.write(json.dumps({"set": label_set, "n": n, "draw": label, **{
+                    k: ({str(t): a for t, a in v.items()} if isinstance(v, dict)
+                        else v) for k, v in r.items()}}) + "\n")
+        focal = f"{r['focal']:.0f}" if r["focal"] else "–"
+        print(f"| {label_set} | {n} | {label} | " + " | ".join(
+            f"{100 * r[m][15.0]:.1f} / {100 * r[m][30.0]:.1f}" for m in METHODS)
+            + f" | {r['reg COLMAP incremental']:.2f} / {r['reg COLMAP global']:.2f}"
+            f" / {r['reg geometry only']:.2f} | {focal} | "
+            f"{r['s plain']:.1f} / "
+            f"{r['s geometry only']:.1f} / {r['s learned']:.1f} / "
+            f"{r['s hybrid']:.1f} |", flush=True)
     summarise(rows)
 
 

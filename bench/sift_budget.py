@@ -23,11 +23,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from autobox_solve import _link_set  # noqa: E402  (symlinked subsets of a posed set)
 from colmap_paths import timed_pipeline  # noqa: E402  (extract, match, map, timed)
+from hybrid_v2 import cells, subset_photo_set  # noqa: E402  (the benches' cells and subsets)
 
-from relpose_cli.data.folder import crop_boxes, load_crops, load_photo_set  # noqa: E402
-from relpose_cli.data.sampling import draws  # noqa: E402
+from relpose_cli.data.folder import crop_boxes, load_crops  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
 from relpose_cli.inference.pipeline import pairwise_accuracy  # noqa: E402
 
@@ -72,34 +71,27 @@ def main() -> None:
     ap.add_argument("--ns", default="5,10,20")
     ap.add_argument("--draws", type=int, default=1, help="random draws besides uniform")
     args = ap.parse_args()
-    for folder in args.folders:
-        src = load_photo_set(folder)
-        for n in (int(v) for v in args.ns.split(",")):
-            for label, idx in draws(len(src), n, args.draws, 0):
-                with tempfile.TemporaryDirectory() as tmp:
-                    sub = Path(tmp) / "set"
-                    _link_set(src, idx, sub, with_masks=(src.root / "masks").is_dir())
-                    if (src.root / "bboxes.json").is_file():
-                        (sub / "bboxes.json").symlink_to((src.root / "bboxes.json").resolve())
-                    ps = load_photo_set(sub, box="auto")
-                    boxes = crop_boxes(ps, load_crops(ps, 224))
-                    R_gt = np.stack([ps.gt[name].R for name in ps.names])
-                    for size, features, octave in BUDGETS:
-                        reg, (te, tm, tmap) = run(pycolmap, ps, boxes, size, features, octave)
-                        R = np.tile(np.eye(3), (n, 1, 1))
-                        for k, r in reg.items():
-                            R[k] = r
-                        keys = sorted(reg)
-                        acc_reg = (pairwise_accuracy(np.stack([reg[k] for k in keys]),
-                                                     R_gt[keys])[30.0]
-                                   if len(keys) >= 2 else None)
-                        print(json.dumps({
-                            "set": folder.name, "n": n, "draw": label, "size": size,
-                            "features": features, "octave": octave, "registered": len(reg),
-                            "acc30": round(pairwise_accuracy(R, R_gt)[30.0], 3),
-                            "acc30_registered": acc_reg, "s_extract": round(te, 2),
-                            "s_match": round(tm, 2), "s_map": round(tmap, 2),
-                            "load": round(os.getloadavg()[0], 1)}), flush=True)
+    for label_set, n, label, src, idx in cells(args.folders, args.ns, args.draws):
+        with tempfile.TemporaryDirectory() as tmp:
+            ps = subset_photo_set(src, idx, Path(tmp) / "set")
+            boxes = crop_boxes(ps, load_crops(ps, 224))
+            R_gt = np.stack([ps.gt[name].R for name in ps.names])
+            for size, features, octave in BUDGETS:
+                reg, (te, tm, tmap) = run(pycolmap, ps, boxes, size, features, octave)
+                R = np.tile(np.eye(3), (n, 1, 1))
+                for k, r in reg.items():
+                    R[k] = r
+                keys = sorted(reg)
+                acc_reg = (pairwise_accuracy(np.stack([reg[k] for k in keys]),
+                                             R_gt[keys])[30.0]
+                           if len(keys) >= 2 else None)
+                print(json.dumps({
+                    "set": label_set.split("/")[-1], "n": n, "draw": label, "size": size,
+                    "features": features, "octave": octave, "registered": len(reg),
+                    "acc30": round(pairwise_accuracy(R, R_gt)[30.0], 3),
+                    "acc30_registered": acc_reg, "s_extract": round(te, 2),
+                    "s_match": round(tm, 2), "s_map": round(tmap, 2),
+                    "load": round(os.getloadavg()[0], 1)}), flush=True)
 
 
 if __name__ == "__main__":
