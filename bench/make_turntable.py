@@ -22,15 +22,19 @@ from PIL import Image
 from relpose_cli.synthetic.objects import list_objects
 
 
-def turntable(obj, n_views: int, rng: np.random.Generator, frame: int, realism: float):
+def turntable(obj, n_views: int, rng: np.random.Generator, frame: int, realism: float,
+              one_lens: bool = False):
     """Full frames (V, F, F, 3) uint8, square object boxes (V, 4), K (V, 3, 3), R (V, 3, 3).
 
     Cameras orbit the object's +Z axis at one elevation (U(5°, 40°)) with evenly spaced azimuths
-    (random start) and mild roll, like a photo walk around an object on a table.
+    (random start) and mild roll, like a photo walk around an object on a table. Each view draws
+    its own zoom (the object filling 55-80 % of the frame) unless `one_lens`: then every view
+    keeps the first view's focal length, as one camera would, and only the ±5 % distance
+    changes the object's size (the random draws are the same, so the views match otherwise).
     """
     from relpose_cli.synthetic.objects import load_object
     from relpose_cli.synthetic.procedural import random_color
-    from relpose_cli.synthetic.render import Lights
+    from relpose_cli.synthetic.render import Camera, Lights
     from relpose_cli.synthetic.sequences import (
         Degrade,
         _roll,
@@ -58,6 +62,9 @@ def turntable(obj, n_views: int, rng: np.random.Generator, frame: int, realism: 
                       math.sin(elevation)])  # fmt: skip
         R = _roll(look_at_np(d, up), math.radians(rng.uniform(-5, 5)))
         cam = frame_camera(R, distance * rng.uniform(0.95, 1.05), frame, rng.uniform(0.55, 0.8))
+        if one_lens and Ks:
+            f = Ks[0][0, 0]
+            cam = Camera(R, cam.t, f, f, cam.cx, cam.cy, frame, frame)
         img, alpha = render_frame(ro, cam, lights, background(rng, frame, style, base))
         box = mask_box(alpha)
         if box is None:
@@ -77,12 +84,15 @@ def main() -> None:
     ap.add_argument("--frame", type=int, default=512, help="frame size in pixels")
     ap.add_argument("--object", type=int, default=0, help="index among the split's meshes")
     ap.add_argument("--split", choices=("val", "test"), default="val")
+    ap.add_argument("--lens", choices=("per-view", "one"), default="per-view",
+                    help="a zoom drawn per view (the benches' renders so far) or one focal "
+                         "length for the whole walk, as one camera gives")
     args = ap.parse_args()
     torch.set_num_threads(1)
     meshes = [o for o in list_objects()[args.split] if o.source != "procedural"]
     obj = meshes[args.object % len(meshes)]
     rng = np.random.default_rng(args.object)
-    frames, boxes, Ks, R = turntable(obj, args.views, rng, args.frame, 1.0)
+    frames, boxes, Ks, R = turntable(obj, args.views, rng, args.frame, 1.0, args.lens == "one")
     (args.out / "images").mkdir(parents=True, exist_ok=True)
     gt, bboxes = [], {}
     for k in range(0, args.views, args.every):

@@ -19,6 +19,7 @@ from relpose_cli.inference.colmap_engine import (
     _write_masks,
     grow_mask,
     reconstruct,
+    supported,
 )
 from relpose_cli.inference.pipeline import (
     MIN_REGISTERED,
@@ -120,6 +121,32 @@ def test_reconstruction_of_rendered_views_matches_the_truth(turntable):
     assert rec.focal == pytest.approx(420, rel=0.1)  # one shared camera, focal refined
 
 
+def test_shortlisted_pairs_reconstruct_the_same_cameras(turntable, monkeypatch):
+    """Above EXHAUSTIVE_UP_TO photos only the shortlisted pairs are matched (lowered here to
+    take that path on the eight views): fewer pairs, the same accurate cameras."""
+    import pycolmap
+
+    from relpose_cli.inference import pair_shortlist
+
+    paths, truth = turntable
+    monkeypatch.setattr(pair_shortlist, "EXHAUSTIVE_UP_TO", 4)
+    monkeypatch.setattr(pair_shortlist, "SHORTLIST_SHARE", 0.5)
+    monkeypatch.setattr(pair_shortlist, "SHORTLIST_PER_IMAGE", 2)
+    listed = []
+    real = pycolmap.match_image_pairs
+
+    def spy(database, pairing_options, **kwargs):
+        listed.extend(Path(pairing_options.match_list_path).read_text().splitlines())
+        return real(database, pairing_options=pairing_options, **kwargs)
+
+    monkeypatch.setattr(pycolmap, "match_image_pairs", spy)
+    rec = reconstruct(paths, [(384, 384)] * len(paths))
+    assert 8 <= len(listed) < 28
+    assert len(rec.rotations) >= 5
+    # every pair gives < 2° (above); half of them, the widest baselines gone, 2.8°
+    assert max(_relative_errors(rec.rotations, truth)) < 4.0
+
+
 def _angle(M: np.ndarray) -> float:
     return math.degrees(math.acos(np.clip((np.trace(M) - 1) / 2, -1, 1)))
 
@@ -185,6 +212,20 @@ def _disc_grown(fg: np.ndarray, radius: float) -> np.ndarray:
     yy, xx = np.mgrid[0:fg.shape[0], 0:fg.shape[1]]
     d2 = (yy[..., None] - ys) ** 2 + (xx[..., None] - xs) ** 2
     return (d2 <= radius**2).any(-1)
+
+
+def test_support_keeps_cameras_the_geometry_pins_down():
+    from relpose_cli.inference import colmap_engine as ce
+
+    low, few, many = ce.MIN_POINTS - 1, ce.MIN_POINTS, ce.WELL_SEEN
+    strong, weak = ce.MIN_EDGE_INLIERS, ce.MIN_EDGE_INLIERS - 1
+    points = {0: few, 1: few, 2: few, 3: many, 4: low, 5: few}
+    edges = [(0, 1, strong),  # a general edge pins both ends
+             (2, 5, weak),  # too few inliers: neither end is pinned by it
+             (4, 0, 500),  # 4 sees too few points, whatever its edges
+             (5, 9, 500)]  # 9 is not registered: no support for 5
+    assert supported(points, edges) == [0, 1, 3]  # 3: seen by many points, no edge needed
+    assert supported({}, edges) == []
 
 
 def test_sift_upsamples_only_small_photos():

@@ -1,13 +1,14 @@
 """pycolmap as the geometric engine: the photos' own reconstruction, where it registers them.
 
 One shared camera (SIMPLE_RADIAL, so COLMAP refines a single focal length for the set: photos
-of one capture share their lens), SIFT on the object when its masks (slightly shrunk) or boxes
-are given (in a turntable capture the background moves against the object, and its features
-would give the room's rotation), exhaustive matching (N ≤ 20), then a mapper. The largest
-reconstruction's cameras are returned by image index; images it leaves out, or every image
-when mapping fails, are simply absent. Nothing here imports pycolmap until it is called, and a
-missing pycolmap or a failed reconstruction is one warning line and an empty result, never an
-error.
+of one capture share their lens), SIFT inside the masks (slightly shrunk) or boxes the caller
+passes (`folder.keypoint_region`: the object on a turntable, whose still background would give
+the room's rotation; the whole photos otherwise), matching of every pair (above ten photos of
+a shortlist, `pair_shortlist`), then a mapper. The largest reconstruction's cameras that the
+geometry pins down (`supported`) are returned by image index; images it leaves out, or every
+image when mapping fails, are simply absent. Nothing here imports pycolmap until it is
+called, and a missing pycolmap or a failed reconstruction is one warning line and an empty
+result, never an error.
 
 Which mapper (`incremental_mapping` or the global `global_mapping`) is measured in
 `bench/colmap_paths.py`; see RESULTS.md.
@@ -41,10 +42,23 @@ FIRST_OCTAVE: int | None = None  # None: by the photos' size, as above; a bench 
 # its verification of 20 gold_cape photos took 26 s, 2.4x the same photos with a camera each,
 # mostly on pairs that fail; 2,500 kept all 19 verified pairs in 7 s, 1,000 lost 2.
 VERIFY_TRIALS = 2500
+# Above pair_shortlist.EXHAUSTIVE_UP_TO photos only the pairs most likely to verify are matched
+# in full (pair_shortlist.py); False matches every pair (a bench's baseline).
+SHORTLIST = True
 # Object masks are shrunk by 2% of the long side: keypoints on the silhouette see the background
 # too, which stands still on a turntable and pulls towards the room (bench/turntable_still.py).
 MASK_MARGIN = -0.02
 MIN_KEPT = 0.25  # a shrunk mask keeping less of the object than this: the mask as given
+# A registered camera is kept only where the geometry pins it down: it observes at least
+# MIN_POINTS of the model's 3D points, and either WELL_SEEN of them or one two-view edge to
+# another registered image that is a general epipolar geometry (COLMAP's CALIBRATED /
+# UNCALIBRATED) with at least MIN_EDGE_INLIERS inliers. Edges that a homography explains
+# (PLANAR / PANORAMIC) do not count: on renders of boxes the global mapper registered views on
+# such edges alone, with 35-66 points each and tens of degrees wrong, while small baselines are
+# labelled so too and pin their cameras with hundreds of points (RESULTS.md).
+MIN_POINTS = 8
+WELL_SEEN = 100
+MIN_EDGE_INLIERS = 30
 
 
 @dataclass
@@ -57,6 +71,7 @@ class Reconstruction:
     focal: float | None = None
     mapper: str = "global"
     calibrated_focal: float | None = None  # the view graph's self-calibration, before mapping
+    unsupported: list[int] = field(default_factory=list)  # registered, dropped by `supported`
 
 
 def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
@@ -73,6 +88,38 @@ def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
     opts.random_seed = seed
     opts.num_threads = 1
     return pycolmap.incremental_mapping(database, images, out, options=opts)
+
+
+def supported(points: dict[int, int], edges: Sequence[tuple[int, int, int]]) -> list[int]:
+    """The registered images whose camera the geometry pins down (see MIN_POINTS).
+
+    points: 3D points observed by each registered image index; edges: (a, b, inliers) of the
+    general (non-planar) verified two-view geometries between image indices."""
+    general: dict[int, int] = {}
+    for a, b, inliers in edges:
+        if a in points and b in points and a != b:
+            general[a] = max(general.get(a, 0), inliers)
+            general[b] = max(general.get(b, 0), inliers)
+    return sorted(k for k, n in points.items() if n >= MIN_POINTS and (
+        n >= WELL_SEEN or general.get(k, 0) >= MIN_EDGE_INLIERS))
+
+
+def _general_edges(pycolmap, database: Path, index: dict[str, int]) -> list[tuple[int, int, int]]:
+    """(a, b, inliers) of the database's CALIBRATED / UNCALIBRATED two-view geometries."""
+    general = {pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
+               pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED}
+    db = pycolmap.Database.open(database)
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+    finally:
+        db.close()
+    edges = []
+    for pair_id, geometry in zip(pair_ids, geometries, strict=True):
+        if geometry.config in general:
+            i1, i2 = pycolmap.pair_id_to_image_pair(pair_id)
+            edges.append((index[names[i1]], index[names[i2]], len(geometry.inlier_matches)))
+    return edges
 
 
 def first_octave(sizes: Sequence[tuple[int, int]]) -> int:
@@ -181,6 +228,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
                  masks=None, mask_margin: float = MASK_MARGIN,
                  focal: float | None = None) -> Reconstruction:
     from relpose_cli.inference.focal_calibration import calibrate_focal
+    from relpose_cli.inference.pair_shortlist import choose_pairs
 
     pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
     names = [f"{k:03d}{Path(p).suffix.lower()}" for k, p in enumerate(paths)]
@@ -219,10 +267,19 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             verification = pycolmap.TwoViewGeometryOptions()
             verification.ransac.max_num_trials = VERIFY_TRIALS
             verification.ransac.random_seed = seed  # its default (-1) draws a new seed per run
-            pycolmap.match_exhaustive(db, verification_options=verification,
-                                      device=pycolmap.Device.cpu)
+            pairs = choose_pairs(pycolmap, db, names) if SHORTLIST else None
+            if pairs is None:
+                pycolmap.match_exhaustive(db, verification_options=verification,
+                                          device=pycolmap.Device.cpu)
+            else:
+                listed = tmp_path / "pairs.txt"
+                listed.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+                pycolmap.match_image_pairs(
+                    db, pairing_options=pycolmap.ImportedPairingOptions(match_list_path=listed),
+                    verification_options=verification, device=pycolmap.Device.cpu)
             if focal is None and shared:
                 calibrated = calibrate_focal(pycolmap, db, seed=seed)
+            edges = _general_edges(pycolmap, db, {n: k for k, n in enumerate(names)})
             maps = run_mapper(pycolmap, db, images, out, mapper, seed)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
             logger.warning("COLMAP reconstruction failed (%s): learned energies only", e)
@@ -230,12 +287,19 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
     index = {n: k for k, n in enumerate(names)}
     best = Reconstruction(mapper=mapper)
     for rec in maps.values():
-        posed = {index[im.name]: np.asarray(im.cam_from_world().rotation.matrix(), np.float64)
-                 for im in rec.images.values() if im.has_pose and im.name in index}
-        if len(posed) > len(best.rotations):
+        posed = {index[im.name]: im for im in rec.images.values()
+                 if im.has_pose and im.name in index}
+        if len(posed) > len(best.rotations) + len(best.unsupported):
+            keep = supported({k: im.num_points3D for k, im in posed.items()}, edges)
             focals = [float(c.params[0]) for c in rec.cameras.values()]
-            best = Reconstruction(posed, focals[0] if len(focals) == 1 else None, mapper)
+            best = Reconstruction(
+                {k: np.asarray(posed[k].cam_from_world().rotation.matrix(), np.float64)
+                 for k in keep},
+                focals[0] if len(focals) == 1 else None, mapper,
+                unsupported=sorted(set(posed) - set(keep)))
     best.calibrated_focal = calibrated
-    logger.info("COLMAP (%s mapper) registered %d of %d images (focal %s, view graph %s)",
-                mapper, len(best.rotations), len(paths), best.focal, calibrated)
+    logger.info("COLMAP (%s mapper) registered %d of %d images, %d of them with too little "
+                "support (focal %s, view graph %s)", mapper,
+                len(best.rotations) + len(best.unsupported), len(paths), len(best.unsupported),
+                best.focal, calibrated)
     return best
