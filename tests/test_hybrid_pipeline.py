@@ -112,10 +112,11 @@ def test_hybrid_with_too_few_registered_is_the_learned_solve_for_any_method(mode
 
 def test_hybrid_keeps_the_registered_cameras_and_places_the_rest(model):
     images = _images()
-    recon = Reconstruction({k: TRUTH[k] for k in range(3)}, 500.0)
+    recon = Reconstruction({k: TRUTH[k] for k in range(3)}, 500.0, unsupported=[3])
     with torch.no_grad():
         res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, **TABLE)
     assert res.settings["colmap_used"] and res.settings["new"] == [3]
+    assert res.settings["colmap_registered"] == 3 and res.settings["colmap_unsupported"] == 1
     assert relative_rotation_errors(res.rotations[:3], TRUTH[:3]).max() < 1e-6
     assert torch.allclose(res.rotations[0], torch.eye(3, dtype=res.rotations.dtype))
 

@@ -246,7 +246,8 @@ def colmap_hybrid_rotations(
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
-             "colmap_registered": len(registered)}
+             "colmap_registered": len(registered),
+             "colmap_unsupported": len(recon.unsupported)}  # registered, too little support
     new = [k for k in range(n) if k not in registered]
     if len(registered) < MIN_REGISTERED or new:
         learned = solve_on(scorer, method, seed, iterations, samples, faithful, progress)
@@ -288,8 +289,11 @@ def colmap_only_rotations(recon, n: int) -> SolveResult:
             R[k] = orthonormalise(torch.as_tensor(recon.rotations[k], dtype=torch.float64) @ anchor)
             confidence[k] = 1.0
     if len(registered) < n:
-        logger.warning("--geometry only: COLMAP registered %d of %d images; the others keep the "
-                       "identity rotation (confidence 0)", len(registered), n)
+        dropped = (f" ({len(recon.unsupported)} more with too little support)"
+                   if recon.unsupported else "")
+        logger.warning("--geometry only: COLMAP registered %d of %d images%s; the others keep "
+                       "the identity rotation (confidence 0)", len(registered), n, dropped)
     settings = {"method": "colmap", "geometry": "only", "colmap_mapper": recon.mapper,
-                "colmap_registered": len(registered)}
+                "colmap_registered": len(registered),
+                "colmap_unsupported": len(recon.unsupported)}
     return SolveResult(R, confidence, [], None, settings)
