@@ -328,3 +328,16 @@ def test_cli_tiny_model_synthetic_and_folder(tmp_path):
     assert r.exit_code == 0, r.output
     rows = json.loads((tmp_path / "f.json").read_text())["rows"]
     assert [(x["category"], x["n"], x["group"]) for x in rows] == [("toy", 3, "other")]
+
+
+def test_synthetic_renders_without_background_photos_say_so(monkeypatch, caplog):
+    import logging
+
+    from relpose_cli.eval.evaluate import synthetic_dataset
+    from relpose_cli.synthetic import sequences
+
+    monkeypatch.setattr(sequences, "_photo_paths", lambda: ())
+    with caplog.at_level(logging.WARNING, logger="relpose"):
+        synthetic_dataset(n_objects=1, n_views=3, image_size=32, categories=["ball"])
+    warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 1 and "no background photos" in warnings[0].getMessage()

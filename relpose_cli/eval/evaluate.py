@@ -609,6 +609,10 @@ def synthetic_dataset(
     from relpose_cli.synthetic import sequences as synthetic
     from relpose_cli.synthetic.objects import list_objects
 
+    if not synthetic.photo_background_count():
+        logger.warning("no background photos in %s: the renders use plain, gradient and noise "
+                       "backgrounds only, so scores differ from runs on a machine that has them",
+                       " or ".join(synthetic.PHOTO_DIRS))
     splits = list_objects()
     chosen: list[tuple[str, Any]] = []
     for key, group in (("test", "seen"), ("test_categories", "unseen")):

@@ -137,6 +137,12 @@ def _photo_paths() -> tuple[str, ...]:
     return tuple(sorted(paths))
 
 
+def photo_background_count() -> int:
+    """How many background photos this machine has (PHOTO_DIRS): without any, renders use
+    plain, gradient and noise backgrounds only, so they differ from renders made with them."""
+    return len(_photo_paths())
+
+
 @functools.lru_cache(maxsize=64)
 def _photo(path: str) -> np.ndarray | None:
     """A background photo (H, W, 3) RGB, at most 640 px; downscaled copies are kept on disk."""
