@@ -19,18 +19,16 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hybrid_v2 import cells, subset_photo_set  # noqa: E402  (the benches' cells and subsets)
+from hybrid_v2 import geometry_scores, linked_cells  # noqa: E402  (the benches' cells)
 
 from relpose_cli.data.folder import crop_boxes, load_crops  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
-from relpose_cli.inference.pipeline import pairwise_accuracy  # noqa: E402
 
 CONFIGS = [  # (keypoints from, max features, first octave)
     ("box", 8192, -1), ("whole", 8192, -1), ("whole", 4096, -1), ("box", 4096, -1),
@@ -44,12 +42,9 @@ def run(ps, boxes, region: str, features: int, octave: int) -> dict:
     t = time.perf_counter()
     rec = ce.reconstruct(ps.paths, ps.sizes, boxes if region == "box" else None, ps.orientations)
     seconds = time.perf_counter() - t
-    R_gt = np.stack([ps.gt[name].R for name in ps.names])
-    R = np.tile(np.eye(3), (len(ps), 1, 1))
-    for k, r in rec.rotations.items():
-        R[k] = r
+    acc, _ = geometry_scores(rec.rotations, np.stack([ps.gt[name].R for name in ps.names]))
     return {"registered": round(len(rec.rotations) / len(ps), 3),
-            "acc30": round(pairwise_accuracy(R, R_gt)[30.0], 3), "s": round(seconds, 2),
+            "acc30": round(acc, 3), "s": round(seconds, 2),
             "load": round(os.getloadavg()[0], 1)}
 
 
@@ -64,20 +59,18 @@ def main() -> None:
     print("| set | N | draw | " + " | ".join(f"{r} {f}/{o}" for r, f, o in CONFIGS)
           + " |  (registered, Acc@30, seconds)")
     print("|---|---|---|" + "---|" * len(CONFIGS))
-    for label_set, n, label, src, idx in cells(args.folders, args.ns, args.draws,
-                                               reference=args.reference):
-        with tempfile.TemporaryDirectory() as tmp:
-            ps = subset_photo_set(src, idx, Path(tmp) / "set")
-            boxes = crop_boxes(ps, load_crops(ps, 224))
-            row = []
-            for region, features, octave in CONFIGS:
-                r = run(ps, boxes, region, features, octave)
-                row.append(f"{r['registered']:.2f} {r['acc30']:.2f} {r['s']:.0f}")
-                if args.jsonl:
-                    with args.jsonl.open("a") as fh:
-                        fh.write(json.dumps({
-                            "set": label_set, "n": n, "draw": label, "region": region,
-                            "features": features, "octave": octave, **r}) + "\n")
+    for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws,
+                                                reference=args.reference):
+        boxes = crop_boxes(ps, load_crops(ps, 224))
+        row = []
+        for region, features, octave in CONFIGS:
+            r = run(ps, boxes, region, features, octave)
+            row.append(f"{r['registered']:.2f} {r['acc30']:.2f} {r['s']:.0f}")
+            if args.jsonl:
+                with args.jsonl.open("a") as fh:
+                    fh.write(json.dumps({
+                        "set": label_set, "n": n, "draw": label, "region": region,
+                        "features": features, "octave": octave, **r}) + "\n")
         print(f"| {label_set} | {n} | {label} | " + " | ".join(row) + " |", flush=True)
 
 if __name__ == "__main__":

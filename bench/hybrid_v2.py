@@ -113,6 +113,28 @@ def cells(folders: list[Path], ns: str, n_draws: int, seed: int = 0, reference: 
                     yield label_set, n, label, src, idx
 
 
+def linked_cells(folders: list[Path], ns: str, n_draws: int, seed: int = 0,
+                 reference: str = "gt"):
+    """`cells`, each as (set label, N, draw label, photo set of its frames), the frames linked
+    into a temporary folder that lasts while the caller works on that cell."""
+    for label_set, n, label, src, idx in cells(folders, ns, n_draws, seed, reference):
+        with tempfile.TemporaryDirectory(prefix="relpose-cell-") as tmp:
+            yield label_set, n, label, subset_photo_set(src, idx, Path(tmp) / "set")
+
+
+def geometry_scores(rotations: dict[int, np.ndarray], R_gt: np.ndarray
+                    ) -> tuple[float, float | None]:
+    """Acc@30 of a reconstruction's {index: R} over all ordered pairs (identity where
+    unregistered, the paper's rule) and over the pairs of registered images (None below 2)."""
+    R = np.tile(np.eye(3), (len(R_gt), 1, 1))
+    for k, r in rotations.items():
+        R[k] = r
+    keys = sorted(rotations)
+    among = (pairwise_accuracy(np.stack([rotations[k] for k in keys]), R_gt[keys])[30.0]
+             if len(keys) >= 2 else None)
+    return pairwise_accuracy(R, R_gt)[30.0], among
+
+
 def run_draw(src, idx, model) -> dict:
     out: dict = {}
     with tempfile.TemporaryDirectory(prefix="relpose-hybrid-v2-") as tmp:

@@ -19,17 +19,15 @@ import json
 import os
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hybrid_v2 import cells, subset_photo_set  # noqa: E402  (the benches' cells and subsets)
+from hybrid_v2 import geometry_scores, linked_cells  # noqa: E402  (the benches' cells)
 
 from relpose_cli.data.folder import keypoint_region, load_crops  # noqa: E402
-from relpose_cli.eval.metrics import pair_indices, relative_rotation_errors  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
 from relpose_cli.inference import pair_shortlist as sl  # noqa: E402
 
@@ -44,18 +42,9 @@ def run(ps, region, share: float | None, per_image: int | None) -> dict:
     t = time.perf_counter()
     rec = ce.reconstruct(ps.paths, ps.sizes, region[0], ps.orientations, masks=region[1])
     seconds = time.perf_counter() - t
-    R_gt = np.stack([ps.gt[name].R for name in ps.names])
-    R = np.tile(np.eye(3), (len(ps), 1, 1))
-    for k, r in rec.rotations.items():
-        R[k] = r
-    err = np.asarray(relative_rotation_errors(R, R_gt))
-    i, j = pair_indices(len(ps))
-    reg = np.zeros(len(ps), bool)
-    reg[list(rec.rotations)] = True
-    both = reg[i] & reg[j]
-    acc = float((err < 30).mean())
-    acc_reg = float((err[both] < 30).mean()) if both.any() else float("nan")
-    return {"registered": round(reg.mean(), 3), "acc30": round(acc, 3),
+    acc, among = geometry_scores(rec.rotations, np.stack([ps.gt[name].R for name in ps.names]))
+    acc_reg = float("nan") if among is None else among
+    return {"registered": round(len(rec.rotations) / len(ps), 3), "acc30": round(acc, 3),
             "acc30_registered": round(acc_reg, 3), "s": round(seconds, 2),
             "load": round(os.getloadavg()[0], 1)}
 
@@ -99,21 +88,19 @@ def main() -> None:
     print("| set | N | draw | " + " | ".join(c for c, _, _ in CONFIGS)
           + " |  (registered, Acc@30, Acc@30 among registered, seconds)")
     print("|---|---|---|" + "---|" * len(CONFIGS))
-    for label_set, n, label, src, idx in cells(args.folders, args.ns, args.draws,
-                                               reference=args.reference):
-        with tempfile.TemporaryDirectory() as tmp:
-            ps = subset_photo_set(src, idx, Path(tmp) / "set")
-            region = keypoint_region(ps, load_crops(ps, 224))
-            out = []
-            for name, share, per_image in CONFIGS:
-                r = {"set": label_set, "n": n, "draw": label, "config": name,
-                     **run(ps, region, share, per_image)}
-                rows.append(r)
-                out.append(f"{r['registered']:.2f} {r['acc30']:.2f} "
-                           f"{r['acc30_registered']:.2f} {r['s']:.0f}")
-                if args.jsonl:
-                    with args.jsonl.open("a") as fh:
-                        fh.write(json.dumps(r) + "\n")
+    for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws,
+                                                reference=args.reference):
+        region = keypoint_region(ps, load_crops(ps, 224))
+        out = []
+        for name, share, per_image in CONFIGS:
+            r = {"set": label_set, "n": n, "draw": label, "config": name,
+                 **run(ps, region, share, per_image)}
+            rows.append(r)
+            out.append(f"{r['registered']:.2f} {r['acc30']:.2f} "
+                       f"{r['acc30_registered']:.2f} {r['s']:.0f}")
+            if args.jsonl:
+                with args.jsonl.open("a") as fh:
+                    fh.write(json.dumps(r) + "\n")
         print(f"| {label_set} | {n} | {label} | " + " | ".join(out) + " |", flush=True)
     report(rows)
 

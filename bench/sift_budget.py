@@ -24,11 +24,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from colmap_paths import timed_pipeline  # noqa: E402  (extract, match, map, timed)
-from hybrid_v2 import cells, subset_photo_set  # noqa: E402  (the benches' cells and subsets)
+from hybrid_v2 import geometry_scores, linked_cells  # noqa: E402  (the benches' cells)
 
 from relpose_cli.data.folder import crop_boxes, load_crops  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
-from relpose_cli.inference.pipeline import pairwise_accuracy  # noqa: E402
 
 BUDGETS = [(1600, 8192, -1), (1600, 8192, 0), (1000, 4096, 0), (800, 4096, 0)]
 
@@ -71,27 +70,18 @@ def main() -> None:
     ap.add_argument("--ns", default="5,10,20")
     ap.add_argument("--draws", type=int, default=1, help="random draws besides uniform")
     args = ap.parse_args()
-    for label_set, n, label, src, idx in cells(args.folders, args.ns, args.draws):
-        with tempfile.TemporaryDirectory() as tmp:
-            ps = subset_photo_set(src, idx, Path(tmp) / "set")
-            boxes = crop_boxes(ps, load_crops(ps, 224))
-            R_gt = np.stack([ps.gt[name].R for name in ps.names])
-            for size, features, octave in BUDGETS:
-                reg, (te, tm, tmap) = run(pycolmap, ps, boxes, size, features, octave)
-                R = np.tile(np.eye(3), (n, 1, 1))
-                for k, r in reg.items():
-                    R[k] = r
-                keys = sorted(reg)
-                acc_reg = (pairwise_accuracy(np.stack([reg[k] for k in keys]),
-                                             R_gt[keys])[30.0]
-                           if len(keys) >= 2 else None)
-                print(json.dumps({
-                    "set": label_set.split("/")[-1], "n": n, "draw": label, "size": size,
-                    "features": features, "octave": octave, "registered": len(reg),
-                    "acc30": round(pairwise_accuracy(R, R_gt)[30.0], 3),
-                    "acc30_registered": acc_reg, "s_extract": round(te, 2),
-                    "s_match": round(tm, 2), "s_map": round(tmap, 2),
-                    "load": round(os.getloadavg()[0], 1)}), flush=True)
+    for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws):
+        boxes = crop_boxes(ps, load_crops(ps, 224))
+        R_gt = np.stack([ps.gt[name].R for name in ps.names])
+        for size, features, octave in BUDGETS:
+            reg, (te, tm, tmap) = run(pycolmap, ps, boxes, size, features, octave)
+            acc, acc_reg = geometry_scores(reg, R_gt)
+            print(json.dumps({
+                "set": label_set.split("/")[-1], "n": n, "draw": label, "size": size,
+                "features": features, "octave": octave, "registered": len(reg),
+                "acc30": round(acc, 3), "acc30_registered": acc_reg,
+                "s_extract": round(te, 2), "s_match": round(tm, 2), "s_map": round(tmap, 2),
+                "load": round(os.getloadavg()[0], 1)}), flush=True)
 
 
 if __name__ == "__main__":
