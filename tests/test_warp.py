@@ -8,7 +8,7 @@ from relpose_cli.config import ModelConfig
 from relpose_cli.geometry.rotations import geodesic_distance
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.model.relpose import RelPoseModel
-from relpose_cli.model.warp import warp_matrix
+from relpose_cli.model.warp import warp_matrix, warp_scores
 from relpose_cli.model.weights import init_from, save_checkpoint
 
 
@@ -62,6 +62,41 @@ def test_model_with_warp_scores_shared_and_per_pair_rotations_alike(tmp_path):
         assert torch.allclose(shared, per_pair, atol=1e-5)
         model.warp_scale.fill_(0.0)
         assert not torch.allclose(model.energies(feats[:2], feats[1:], R), shared)
+
+
+def _random_rotations(shape: tuple[int, ...], seed: int) -> torch.Tensor:
+    from scipy.spatial.transform import Rotation
+
+    n = math.prod(shape)
+    R = Rotation.random(n, random_state=seed).as_matrix()
+    return torch.tensor(R, dtype=torch.float32).reshape(*shape, 3, 3)
+
+
+def test_gathered_warp_scores_equal_the_warp_matrix_product():
+    for size in (5, 7):
+        R = _random_rotations((4, 30), seed=size)
+        R[:, 0] = torch.eye(3)  # includes the identity: every tap on a cell centre
+        corr = torch.randn(4, size**4)
+        dense = torch.einsum("pn,pqn->pq", corr, warp_matrix(R, size).flatten(-2))
+        assert torch.allclose(warp_scores(corr, R, size), dense, atol=1e-5)
+
+
+def test_pair_energies_equal_the_query_embedding_path_and_have_gradients():
+    cfg = ModelConfig(image_size=64, spatial_channels=8, hidden=32, warp=True, frame=True)
+    torch.manual_seed(2)
+    model = RelPoseModel(cfg, pretrained_backbone=False).eval()
+    feats = model.encode(torch.randn(3, 3, 64, 64)).detach()
+    pair = model.pair_embedding(feats[:2], feats[1:]).detach()
+    R = _random_rotations((2, 9), seed=3)
+    with torch.no_grad():
+        via_query = model.score(pair, model.query_embedding(R))
+        assert torch.allclose(model.pair_energies(pair, R), via_query, atol=1e-4)
+        shared = R[0]
+        assert torch.allclose(model.pair_energies(pair, shared),
+                              model.score(pair, model.query_embedding(shared)))
+    R = R.clone().requires_grad_(True)
+    model.pair_energies(pair, R).sum().backward()
+    assert torch.isfinite(R.grad).all() and R.grad.abs().sum() > 0
 
 
 def test_init_from_a_checkpoint_without_warp_keeps_the_new_scale(tmp_path):

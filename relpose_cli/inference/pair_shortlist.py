@@ -37,7 +37,10 @@ def largest_features(keypoints: np.ndarray, descriptors: np.ndarray,
 
 def match_counts(descriptors: Sequence[np.ndarray]) -> np.ndarray:
     """(N, N) symmetric counts of mutual nearest neighbours passing the ratio test between
-    every two photos' unit descriptors (diagonal 0)."""
+    every two photos' unit descriptors (diagonal 0). A feature tied with another for its
+    nearest neighbour's best similarity counts as mutual too (COLMAP's uint8 descriptors
+    repeat now and then: on 20 gold_cape photos that moved 4 of 190 pair counts, not the
+    shortlist)."""
     n = len(descriptors)
     counts = np.zeros((n, n), np.int64)
     for a in range(n):
@@ -49,7 +52,9 @@ def match_counts(descriptors: Sequence[np.ndarray]) -> np.ndarray:
             rows = np.arange(len(da))
             best_b = sim.argmax(1)
             first = sim[rows, best_b]
-            mutual = sim.argmax(0)[best_b] == rows
+            # mutual: the row's best is its column's best too (numpy's column max is ~40x faster
+            # than its column argmax on these 1024 x 1024 blocks: 0.5 s for 190 pairs, not 2 s)
+            mutual = first >= sim.max(0)[best_b]
             sim[rows, best_b] = -np.inf
             angles = np.arccos(np.clip(np.stack([first, sim.max(1)]), -1.0, 1.0))
             ok = mutual & (angles[0] < MAX_RATIO * angles[1])

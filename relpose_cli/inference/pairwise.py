@@ -208,11 +208,12 @@ def compute_table(
             if pe is not None:
                 # rotation halves only for the fine cells some pair needs
                 needed, slot = idx.unique(return_inverse=True)
-                qe_fine = model.query_embedding(fine[needed])
+                qe_fine = model.query_embedding(fine[needed], warp=False)
                 step = max(1, MAX_BATCH // idx.shape[1])
                 for s in range(0, len(pairs), step):
                     sel = allp[s : s + step]
-                    E[sel[:, None], idx[sel]] = model.score(pe[sel], qe_fine[slot[sel]])
+                    E[sel[:, None], idx[sel]] = model.pair_energies(
+                        pe[sel], fine[idx[sel]], qe_fine[slot[sel]])
                     done += len(sel) * idx.shape[1]
                     if progress is not None:
                         progress(min(done, total), total)
@@ -265,7 +266,7 @@ class ModelScorer:
         for s in range(0, Q, step):
             chunk = Rf[:, s : s + step]
             if self._pe is not None:
-                e = self.model.score(self._pe[i, j], self.model.query_embedding(chunk))
+                e = self.model.pair_energies(self._pe[i, j], chunk)
             else:
                 e = self.model.energies(self.features[i], self.features[j], chunk)
             out.append(e)

@@ -9,7 +9,7 @@ from torch import Tensor, nn
 from relpose_cli.config import ModelConfig
 from relpose_cli.model.backbone import build_backbone
 from relpose_cli.model.energy import EnergyHead
-from relpose_cli.model.warp import warp_matrix
+from relpose_cli.model.warp import warp_matrix, warp_scores
 
 # diag(-1, -1, 1): PyTorch3D camera axes <-> OpenCV camera axes.
 _FLIP = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
@@ -110,45 +110,65 @@ class RelPoseModel(nn.Module):
         """
         return self.frame_head(feat).view(-1, 3, 3)
 
-    def query_embedding(self, R_j_from_i: Tensor) -> Tensor:
+    def query_embedding(self, R_j_from_i: Tensor, warp: bool = True) -> Tensor:
         """Candidate rotations (..., 3, 3), OpenCV -> (..., E') rotation half of the energy.
 
         E' = hidden (the first-layer rotation half), followed with the warp energy by the
-        flattened warp matrix of each rotation (`model/warp.py`), and with the frame energy by
-        the flattened rotation itself.
+        flattened warp matrix of each rotation (`model/warp.py`; left out with warp=False, for
+        `pair_energies`), and with the frame energy by the flattened rotation itself.
         """
         R_in = R_j_from_i
         if self.config.rotation_input == "pytorch3d-row":
             R_in = opencv_to_official_rotation(R_j_from_i)
         parts = [self.head.query_embedding(R_in)]
-        if self.config.warp:
+        if self.config.warp and warp:
             parts.append(warp_matrix(R_j_from_i, self.map_size).flatten(-2))
         if self.config.frame:
             parts.append(R_j_from_i.flatten(-2))
         return torch.cat(parts, -1)
 
-    def energy_terms(self, pair: Tensor, query: Tensor) -> dict[str, Tensor]:
+    def energy_terms(self, pair: Tensor, query: Tensor,
+                     warp: Tensor | None = None) -> dict[str, Tensor]:
         """Pair halves (P, E) and rotation halves (Q, E') or (P, Q, E') -> each term's (P, Q)
-        energies: "mlp", then "warp" and "frame" where the model has them."""
+        energies: "mlp", then "warp" and "frame" where the model has them. warp: the (P, Q)
+        warp scores when they were gathered already (the query then has no warp part)."""
         h = self.config.hidden
         terms = {"mlp": self.head(pair[:, :h], query[..., :h])}
-        start = h
+        start = q_start = h
         if self.config.warp:
             n = self.map_size**4
-            bilinear = _bilinear(pair[:, start : start + n], query[..., start : start + n])
-            terms["warp"] = self.warp_scale * bilinear
+            if warp is None:
+                warp = _bilinear(pair[:, start : start + n], query[..., q_start : q_start + n])
+                q_start += n
+            terms["warp"] = self.warp_scale * warp
             start += n
         if self.config.frame:
-            terms["frame"] = _bilinear(pair[:, start : start + 9], query[..., start : start + 9])
+            frame = query[..., q_start : q_start + 9]
+            terms["frame"] = _bilinear(pair[:, start : start + 9], frame)
         return terms
 
     def score(self, pair: Tensor, query: Tensor) -> Tensor:
         """Pair halves (P, E) and rotation halves (Q, E') or (P, Q, E') -> energies (P, Q)."""
         return sum(self.energy_terms(pair, query).values())
 
+    def pair_energies(self, pair: Tensor, R_j_from_i: Tensor, query: Tensor | None = None
+                      ) -> Tensor:
+        """Pair halves (P, E) and rotations (Q | P×Q, 3, 3) -> energies (P, Q), as
+        `score(pair, query_embedding(R))`. Per-pair rotations share no rotation half, so their
+        warp term is read off each pair's correlation at the landing cells (`warp_scores`)
+        rather than through a (n², n²) warp matrix per (pair, rotation): the solvers' hot path.
+        query: `query_embedding(R, warp=False)` when the caller has it already."""
+        if not self.config.warp or R_j_from_i.ndim == 3:
+            return self.score(pair, self.query_embedding(R_j_from_i))
+        h, n = self.config.hidden, self.map_size**4
+        warp = warp_scores(pair[:, h : h + n], R_j_from_i, self.map_size)
+        if query is None:
+            query = self.query_embedding(R_j_from_i, warp=False)
+        return sum(self.energy_terms(pair, query, warp).values())
+
     def energies(self, feat_i: Tensor, feat_j: Tensor, R_j_from_i: Tensor) -> Tensor:
         """Features (P, D) x2 and rotations (Q, 3, 3) or (P, Q, 3, 3) -> energies (P, Q)."""
-        return self.score(self.pair_embedding(feat_i, feat_j), self.query_embedding(R_j_from_i))
+        return self.pair_energies(self.pair_embedding(feat_i, feat_j), R_j_from_i)
 
     def forward(self, images_i: Tensor, images_j: Tensor, R_j_from_i: Tensor) -> Tensor:
         """Images (P, 3, S, S) x2, rotations (Q | P×Q, 3, 3) -> energies (P, Q)."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 RADIUS = 0.95  # sphere radius in crop units: the crop is the object's box x ~1.15
@@ -62,3 +63,20 @@ def warp_matrix(R: Tensor, size: int, radius: float = RADIUS) -> Tensor:
     flat = (rows[:, None] * n + col).flatten(-2)  # (..., 4M) positions in the flat (n, n) matrix
     W = R.new_zeros(R.shape[:-2] + (n * n,)).scatter_add(-1, flat, w.flatten(-2))
     return W.reshape(R.shape[:-2] + (n, n))
+
+
+def warp_scores(corr: Tensor, R: Tensor, size: int, radius: float = RADIUS) -> Tensor:
+    """Warp scores (P, Q) of per-pair rotations R (P, Q, 3, 3) for flattened correlations corr
+    (P, size⁴): Σ corr · warp_matrix(R) without building the mostly-zero (size², size²)
+    matrices. Row m of a pair's correlation is a size x size map over image j's cells;
+    `grid_sample` reads it bilinearly where cell m lands, with the same cell-centre convention
+    and zeros outside (the solvers' hot path; equal up to float rounding, ~30x faster)."""
+    src, rows = _sources(size, radius)
+    P, Q, M = R.shape[0], R.shape[1], len(src)
+    X = R @ src.to(R).T  # (P, Q, 3, M)
+    facing = (-X[..., 2, :] / radius).clamp(min=0) / M
+    maps = corr.reshape(P, size * size, size, size)[:, rows.to(corr.device)]  # (P, M, s, s)
+    where = X[..., :2, :].permute(0, 3, 1, 2).reshape(P * M, Q, 1, 2)  # (x, y) in [-1, 1]
+    read = F.grid_sample(maps.reshape(P * M, 1, size, size), where, mode="bilinear",
+                         padding_mode="zeros", align_corners=False)
+    return (read.reshape(P, M, Q).transpose(1, 2) * facing).sum(-1)

@@ -106,8 +106,8 @@ class TrainStep(nn.Module):
             negatives = shared_negatives(grid, candidates - 1, generator)
             energies = torch.cat(
                 [
-                    m.score(pair, m.query_embedding(R_rel[:, None])),
-                    m.score(pair, m.query_embedding(negatives)),
+                    m.pair_energies(pair, R_rel[:, None]),
+                    m.pair_energies(pair, negatives),
                 ],
                 -1,
             )
