@@ -99,6 +99,14 @@ def command(
             "axis with the object's up axis (+Z of the render's world; renders only, not CO3D)."
         ),
     ] = 0.0,
+    dense_weight: Annotated[
+        float,
+        typer.Option(
+            help="Weight of a dense loss on the spatial maps the warp term compares: each map "
+            "cell must pick the cell of the other view that sees its surface point (labels from "
+            "the render's depth: caches rendered with --depth only)."
+        ),
+    ] = 0.0,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -131,6 +139,8 @@ def command(
         raise RelposeError(f"--model must be relpose or regression, got {model_kind!r}")
     if up_weight and (model_kind != "relpose" or not cfg_model.frame):
         raise RelposeError("--up-weight needs the frame energy (--preset lite0-synthetic-frame)")
+    if dense_weight and (model_kind != "relpose" or cfg_model.pair_encoder != "corr"):
+        raise RelposeError("--dense-weight needs the energy model's spatial maps (lite0 presets)")
     if model_kind == "regression":
         from relpose_cli.model.regression import RegressionConfig, build_regression_model
 
@@ -146,7 +156,8 @@ def command(
             fresh = init_from(model, init)
             if fresh and rank == 0:
                 console.print(f"--init: new in this architecture: {', '.join(fresh)}")
-    bank = load_render_cache(data, max_sequences)
+    cells = model.map_size if dense_weight else None
+    bank = load_render_cache(data, max_sequences, cells)
     if world > 1:  # each rank trains on its own slice of the sequences
         bank = bank.subset(range(rank, bank.num_sequences, world))
     val = load_render_cache(val_data) if val_data else None
@@ -165,6 +176,7 @@ def command(
         ckpt_every=ckpt_every,
         time_limit_min=time_limit,
         up_weight=up_weight,
+        dense_weight=dense_weight,
         seed=seed,
     )
     meta = {

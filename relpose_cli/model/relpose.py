@@ -85,9 +85,8 @@ class RelPoseModel(nn.Module):
         if self.config.pair_encoder == "concat":
             return self.head.embed_feature(torch.cat([feat_i, feat_j], -1))
         c = self.backbone.out_channels
-        hw = self.map_size**2
-        gi, si = feat_i[:, :c], feat_i[:, c:].reshape(len(feat_i), -1, hw)
-        gj, sj = feat_j[:, :c], feat_j[:, c:].reshape(len(feat_j), -1, hw)
+        gi, si = feat_i[:, :c], self.spatial_maps(feat_i)
+        gj, sj = feat_j[:, :c], self.spatial_maps(feat_j)
         corr = torch.einsum("pcm,pcn->pmn", si, sj).flatten(1)  # (P, hw·hw) cosine similarities
         parts = [self.head.embed_feature(torch.cat([gi, gj, corr], -1))]
         if self.config.warp:
@@ -96,6 +95,10 @@ class RelPoseModel(nn.Module):
             Ai, Aj = self.frame_axes(feat_i), self.frame_axes(feat_j)
             parts.append((Aj @ Ai.transpose(-1, -2)).flatten(1))
         return torch.cat(parts, -1)
+
+    def spatial_maps(self, feat: Tensor) -> Tensor:
+        """Per-image features (P, D) of the corr encoder -> their (P, c', h·w) unit columns."""
+        return feat[:, self.backbone.out_channels :].reshape(len(feat), -1, self.map_size**2)
 
     def frame_axes(self, feat: Tensor) -> Tensor:
         """Per-image features (P, D) -> (P, 3, 3): three axes of the object, in camera

@@ -625,11 +625,14 @@ def shard_views(path: str | Path, i: int) -> tuple[np.ndarray, list[Camera]]:
         if "depth" not in z:
             raise RelposeError(f"{path} has no depth: render it with --depth")
         depth, K, t, R = z["depth"][i], z["K"][i], z["t"][i], z["rotations"][i]
-    size = depth.shape[-1]
-    cams = [Camera(R[v].astype(np.float64), t[v].astype(np.float64), float(K[v, 0, 0]),
+    return depth.astype(np.float32), crop_cameras(K, t, R, depth.shape[-1])
+
+
+def crop_cameras(K: np.ndarray, t: np.ndarray, R: np.ndarray, size: int) -> list[Camera]:
+    """The crop cameras of one sequence from a depth shard's K (V, 3, 3), t (V, 3), R (V, 3, 3)."""
+    return [Camera(R[v].astype(np.float64), t[v].astype(np.float64), float(K[v, 0, 0]),
                    float(K[v, 1, 1]), float(K[v, 0, 2]), float(K[v, 1, 2]), size, size)
-            for v in range(len(depth))]
-    return depth.astype(np.float32), cams
+            for v in range(len(K))]
 
 
 def iter_cache(cache_dir: str | Path) -> Iterator[tuple[np.ndarray, np.ndarray, dict]]:
