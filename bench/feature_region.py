@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hybrid_v2 import geometry_scores, linked_cells  # noqa: E402  (the benches' cells)
+from hybrid_v2 import cell_arguments, geometry_scores, linked_cells  # noqa: E402
 
 from relpose_cli.data.folder import crop_boxes, load_crops  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
@@ -50,11 +50,7 @@ def run(ps, boxes, region: str, features: int, octave: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("folders", nargs="+", type=Path)
-    ap.add_argument("--ns", default="5,10,20")
-    ap.add_argument("--draws", type=int, default=1, help="random draws besides uniform")
-    ap.add_argument("--reference", choices=("gt", "colmap"), default="gt")
-    ap.add_argument("--jsonl", type=Path)
+    cell_arguments(ap, "5,10,20", 1)
     args = ap.parse_args()
     print("| set | N | draw | " + " | ".join(f"{r} {f}/{o}" for r, f, o in CONFIGS)
           + " |  (registered, Acc@30, seconds)")

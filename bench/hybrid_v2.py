@@ -122,6 +122,20 @@ def linked_cells(folders: list[Path], ns: str, n_draws: int, seed: int = 0,
             yield label_set, n, label, subset_photo_set(src, idx, Path(tmp) / "set")
 
 
+def cell_arguments(ap: argparse.ArgumentParser, ns: str, draws: int, folders: str = "+",
+                   reference: bool = True) -> None:
+    """The options of a bench over `linked_cells`: photo set folders, --ns, --draws and (with
+    `reference`) --reference and --jsonl."""
+    ap.add_argument("folders", type=Path, nargs=folders,
+                    help="photo sets with images/ and cameras_gt.json"
+                    + (" (or see --reference)" if reference else ""))
+    ap.add_argument("--ns", default=ns, help="comma-separated N")
+    ap.add_argument("--draws", type=int, default=draws, help="random draws besides uniform")
+    if reference:
+        ap.add_argument("--reference", choices=("gt", "colmap"), default="gt")
+        ap.add_argument("--jsonl", type=Path, help="also append one JSON row per draw here")
+
+
 def geometry_scores(rotations: dict[int, np.ndarray], R_gt: np.ndarray
                     ) -> tuple[float, float | None]:
     """Acc@30 of a reconstruction's {index: R} over all ordered pairs (identity where
@@ -198,13 +212,8 @@ def colmap_reference(folder: Path, dst: Path) -> Path | None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("folders", type=Path, nargs="+",
-                    help="photo sets with images/ and cameras_gt.json (or see --reference)")
-    ap.add_argument("--ns", default="3,5,10,20")
-    ap.add_argument("--draws", type=int, default=3, help="random draws besides uniform")
+    cell_arguments(ap, "3,5,10,20", 3)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--reference", choices=("gt", "colmap"), default="gt")
-    ap.add_argument("--jsonl", type=Path, help="also append one JSON row per draw here")
     ap.add_argument("--report", type=Path, nargs="+",
                     help="reprint the tables from --jsonl files instead of running")
     args = ap.parse_args()

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hybrid_v2 import geometry_scores, linked_cells  # noqa: E402  (the benches' cells)
+from hybrid_v2 import cell_arguments, geometry_scores, linked_cells  # noqa: E402
 
 from relpose_cli.data.folder import keypoint_region, load_crops  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
@@ -74,11 +74,7 @@ def report(rows: list[dict]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("folders", nargs="*", type=Path)
-    ap.add_argument("--ns", default="20")
-    ap.add_argument("--draws", type=int, default=3, help="random draws besides uniform")
-    ap.add_argument("--reference", choices=("gt", "colmap"), default="gt")
-    ap.add_argument("--jsonl", type=Path)
+    cell_arguments(ap, "20", 3, folders="*")
     ap.add_argument("--report", type=Path, help="only summarise the rows of this JSONL file")
     args = ap.parse_args()
     if args.report:

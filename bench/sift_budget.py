@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from colmap_paths import timed_pipeline  # noqa: E402  (extract, match, map, timed)
-from hybrid_v2 import geometry_scores, linked_cells  # noqa: E402  (the benches' cells)
+from hybrid_v2 import cell_arguments, geometry_scores, linked_cells  # noqa: E402
 
 from relpose_cli.data.folder import crop_boxes, load_crops  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
@@ -66,9 +66,7 @@ def main() -> None:
     import pycolmap
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("folders", nargs="+", type=Path)
-    ap.add_argument("--ns", default="5,10,20")
-    ap.add_argument("--draws", type=int, default=1, help="random draws besides uniform")
+    cell_arguments(ap, "5,10,20", 1, reference=False)
     args = ap.parse_args()
     for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws):
         boxes = crop_boxes(ps, load_crops(ps, 224))
