@@ -6,7 +6,8 @@
 Pairwise top-1 as in bench/model_card.py (argmax over the 36,864-rotation grid, the same random
 pairs for every checkpoint); "bundled" stands for the bundled model. One table row per
 checkpoint: Acc@15 / Acc@30 over all pairs, Acc@30 per band of the true relative rotation, the
-median error and the mean NLL of the ground truth's grid cell.
+median error and the mean NLL of the ground truth's grid cell. `--shift 0 0.08` adds rows
+with the features averaged over test-time shifts of each crop (`encode_images(shift=...)`).
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=600)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--shift", type=float, nargs="+", default=[0.0],
+                    help="test-time shifts (fraction of the crop side; 0 = one crop, as trained), "
+                    "one row per value and checkpoint")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     grid = healpix_grid(3)
@@ -45,16 +49,18 @@ def main() -> None:
         bank = load_render_cache(args.data)
         with torch.no_grad():
             cache_trunk(bank, model.backbone.trunk, model.image_size)
-            m = evaluate_pairs(model, bank, args.pairs, grid, seed=args.seed, per_pair=True)
-        bands = by_baseline(m["errors"], m["baselines"])
-        if header is None:
-            header = list(bands)
-            print("| checkpoint | Acc@15 | Acc@30 | " + " | ".join(f"Acc@30 {b}" for b in header)
-                  + " | median error | NLL |")
-            print("|---|---|---|" + "---|" * len(header) + "---|---|")
-        cells = " | ".join(f"{bands[b]['acc30']:.3f}" for b in header)
-        print(f"| {w} | {m['acc15']:.3f} | {m['acc30']:.3f} | {cells} | "
-              f"{m['median_err']:.0f}° | {m['nll']:.2f} |", flush=True)
+            for shift in args.shift:
+                m = evaluate_pairs(model, bank, args.pairs, grid, seed=args.seed,
+                                   per_pair=True, shift=shift)
+                bands = by_baseline(m["errors"], m["baselines"])
+                if header is None:
+                    header = list(bands)
+                    print("| checkpoint | test-time shift | Acc@15 | Acc@30 | "
+                          + " | ".join(f"Acc@30 {b}" for b in header) + " | median error | NLL |")
+                    print("|---|---|---|---|" + "---|" * len(header) + "---|---|")
+                cells = " | ".join(f"{bands[b]['acc30']:.3f}" for b in header)
+                print(f"| {w} | {shift:g} | {m['acc15']:.3f} | {m['acc30']:.3f} | {cells} | "
+                      f"{m['median_err']:.0f}° | {m['nll']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -280,3 +280,16 @@ def test_rendered_object_on_a_cluttered_backdrop_gets_its_box(tmp_path, category
     boxes, sources = autobox.auto_boxes(paths)
     assert sources == ["auto"] * 5
     assert min(autobox.iou(b, t) for b, t in zip(boxes, truth, strict=True)) >= 0.8
+
+
+def test_object_cut_by_the_frame_reaches_the_border():
+    """A striped column running off the top and bottom of the photo: GrabCut's starting
+    rectangle stops 5 % short of those borders, the box must not."""
+    rng = np.random.default_rng(3)
+    img = np.clip(rng.normal(90, 8, (120, 160, 3)), 0, 255).astype(np.uint8)
+    img[:, 55:105] = (200, 30, 40)
+    img[(np.arange(120) // 6) % 2 == 0, 55:105] = (240, 220, 60)
+    box = autobox.grabcut_centre_box(img)
+    assert box is not None
+    assert box[1] == 0.0 and box[3] == 120.0
+    assert abs(box[0] - 55) <= 2 and abs(box[2] - 105) <= 2

@@ -159,14 +159,26 @@ def grabcut_centre_box(pixels: np.ndarray, prior: np.ndarray | None = None,
         return None
     if prior is None:
         mask = np.zeros((h, w), np.uint8)
-        return mask_to_box(_grabcut(pixels, mask, (mx, my, w - 2 * mx, h - 2 * my), iterations))
+        fg = _grabcut(pixels, mask, (mx, my, w - 2 * mx, h - 2 * my), iterations)
+        return _to_border(mask_to_box(fg), mx, my, w, h)
     p = cv2.GaussianBlur(prior.astype(np.float32), (0, 0), 1.5)
     mask = np.full((h, w), cv2.GC_BGD, np.uint8)
     inner = np.where(p > PRIOR_THRESHOLD, cv2.GC_PR_FGD, cv2.GC_PR_BGD).astype(np.uint8)
     mask[my:h - my, mx:w - mx] = inner[my:h - my, mx:w - mx]
     if int((mask == cv2.GC_PR_FGD).sum()) < 10:  # no object colour inside: plain rectangle
         return grabcut_centre_box(pixels, None, margin, iterations)
-    return mask_to_box(_grabcut(pixels, mask, None, iterations))
+    return _to_border(mask_to_box(_grabcut(pixels, mask, None, iterations)), mx, my, w, h)
+
+
+def _to_border(box: Box | None, mx: int, my: int, w: int, h: int) -> Box | None:
+    """Sides of a GrabCut box that stop at its starting rectangle (mx, my in from each border)
+    move out to the photo's border: the strip outside the rectangle is forced background, so
+    an object that fills the frame is cut there, not where it ends."""
+    if box is None:
+        return None
+    x1, y1, x2, y2 = box
+    return (0.0 if x1 <= mx else x1, 0.0 if y1 <= my else y1,
+            float(w) if x2 >= w - mx else x2, float(h) if y2 >= h - my else y2)
 
 
 # ---------------------------------------------------------------------------------------------
