@@ -147,6 +147,27 @@ def test_shortlisted_pairs_reconstruct_the_same_cameras(turntable, monkeypatch):
     assert max(_relative_errors(rec.rotations, truth)) < 4.0
 
 
+def test_database_ids_follow_the_photo_order(turntable, monkeypatch):
+    """The mappers' results depend on image ids; the extractor's threads would hand them out
+    as images finish, so runs on the same photos differed. Ids are fixed before extraction."""
+    import pycolmap
+
+    paths, _ = turntable
+    seen = []
+    real = pycolmap.extract_features
+
+    def spy(database, image_path, **kwargs):
+        real(database, image_path, **kwargs)
+        db = pycolmap.Database.open(database)
+        seen.extend((im.image_id, im.name) for im in db.read_all_images())
+        db.close()
+
+    monkeypatch.setattr(pycolmap, "extract_features", spy)
+    reconstruct(paths, [(384, 384)] * len(paths))
+    names = [name for _, name in sorted(seen)]
+    assert len(names) == len(paths) and names == sorted(names)
+
+
 def _angle(M: np.ndarray) -> float:
     return math.degrees(math.acos(np.clip((np.trace(M) - 1) / 2, -1, 1)))
 

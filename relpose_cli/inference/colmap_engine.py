@@ -261,6 +261,11 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
         calibrated = None
         try:
             mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
+            # images get their database ids here, in `names` order: the extractor's threads
+            # would number them as they finish, and the mappers' results depend on the ids
+            pycolmap.Database.open(db).close()
+            pycolmap.import_images(db, images, camera_mode=mode, image_names=names,
+                                   options=reader)
             pycolmap.extract_features(db, images, image_names=names, camera_mode=mode,
                                       reader_options=reader, extraction_options=extraction,
                                       device=pycolmap.Device.cpu)

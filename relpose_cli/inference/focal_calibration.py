@@ -126,6 +126,7 @@ def _mapper_focal(pycolmap: ModuleType, database_path: Path, work: Path,
     out.mkdir()
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = seed
+    options.num_threads = 1  # as colmap_engine.run_mapper: threaded bundle adjustment varies
     options.min_model_size = 3
     options.extract_colors = False
     options.multiple_models = False
