@@ -28,6 +28,22 @@ from relpose_cli.train.data import cache_trunk, load_render_cache  # noqa: E402
 from relpose_cli.train.trainer import evaluate_pairs  # noqa: E402
 
 
+def band_lines(m: dict, keys: dict[str, str], header: bool) -> list[str]:
+    """Markdown lines of one `evaluate_pairs(..., per_pair=True)` result: Acc@15 / Acc@30, Acc@30
+    per baseline band, median error and NLL after the `keys` columns (name -> value); with the
+    table's header first when `header`."""
+    bands = by_baseline(m["errors"], m["baselines"])
+    lines = []
+    if header:
+        lines.append("| " + " | ".join(keys) + " | Acc@15 | Acc@30 | "
+                     + " | ".join(f"Acc@30 {b}" for b in bands) + " | median error | NLL |")
+        lines.append("|---" * (len(keys) + 2 + len(bands) + 2) + "|")
+    cells = " | ".join(f"{bands[b]['acc30']:.3f}" for b in bands)
+    lines.append("| " + " | ".join(keys.values()) + f" | {m['acc15']:.3f} | {m['acc30']:.3f} | "
+                 f"{cells} | {m['median_err']:.0f}° | {m['nll']:.2f} |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", help="render cache folder")
@@ -43,7 +59,7 @@ def main() -> None:
     grid = healpix_grid(3)
     print(f"{args.data}: {args.pairs} pairs (seed {args.seed}); load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs\n")
-    header = None
+    first = True
     for w in args.weights:
         model = load_model(None if w == "bundled" else w)
         bank = load_render_cache(args.data)
@@ -52,16 +68,9 @@ def main() -> None:
             for shift in args.shift:
                 m = evaluate_pairs(model, bank, args.pairs, grid, seed=args.seed,
                                    per_pair=True, shift=shift)
-                bands = by_baseline(m["errors"], m["baselines"])
-                if header is None:
-                    header = list(bands)
-                    print("| checkpoint | test-time shift | Acc@15 | Acc@30 | "
-                          + " | ".join(f"Acc@30 {b}" for b in header) + " | median error | NLL |")
-                    print("|---|---|---|---|" + "---|" * len(header) + "---|---|")
-                cells = " | ".join(f"{bands[b]['acc30']:.3f}" for b in header)
-                print(f"| {w} | {shift:g} | {m['acc15']:.3f} | {m['acc30']:.3f} | {cells} | "
-                      f"{m['median_err']:.0f}° | {m['nll']:.2f} |", flush=True)
-
+                keys = {"checkpoint": w, "test-time shift": f"{shift:g}"}
+                print("\n".join(band_lines(m, keys, first)), flush=True)
+                first = False
 
 if __name__ == "__main__":
     main()

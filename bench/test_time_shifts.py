@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from model_card import by_baseline  # noqa: E402
+from checkpoints_by_band import band_lines  # noqa: E402
 
 from relpose_cli.data.folder import load_crops, load_photo_set  # noqa: E402
 from relpose_cli.data.images import to_tensor  # noqa: E402
@@ -43,20 +43,10 @@ def render_pairs(model, cache: str, pairs: int, shifts: list[float]) -> None:
     grid = healpix_grid(3)
     bank = load_render_cache(cache)
     print(f"\n{cache}: {pairs} pairs (seed 0)\n")
-    header = None
-    for shift in shifts:
+    for k, shift in enumerate(shifts):
         with torch.no_grad():
             m = evaluate_pairs(model, bank, pairs, grid, seed=0, per_pair=True, shift=shift)
-        bands = by_baseline(m["errors"], m["baselines"])
-        if header is None:
-            header = list(bands)
-            print("| shift | Acc@15 | Acc@30 | " + " | ".join(f"Acc@30 {b}" for b in header)
-                  + " | median error | NLL |")
-            print("|---|---|---|" + "---|" * len(header) + "---|---|")
-        cells = " | ".join(f"{bands[b]['acc30']:.3f}" for b in header)
-        print(f"| {shift:g} | {m['acc15']:.3f} | {m['acc30']:.3f} | {cells} | "
-              f"{m['median_err']:.0f}° | {m['nll']:.2f} |", flush=True)
-
+        print("\n".join(band_lines(m, {"shift": f"{shift:g}"}, k == 0)), flush=True)
 
 def photo_solves(model, folder: Path, ns: list[int], n_draws: int, shifts: list[float]) -> None:
     """Part 2: learned joint solves of N photos of a posed set, the same crops per shift."""
