@@ -169,13 +169,17 @@ def run_draw(src, idx, model) -> dict:
         with torch.no_grad():
             learned = estimate_rotations(model, images).rotations.numpy()
             t2 = time.perf_counter()
-            hybrid = colmap_hybrid_rotations(model, images, recon).rotations.numpy()
+            checked = colmap_hybrid_rotations(model, images, recon)
+            hybrid = checked.rotations.numpy()
             t3 = time.perf_counter()
     only = colmap_only_rotations(recon, len(idx)).rotations.numpy()
     out.update({"geometry only": pairwise_accuracy(only, R_gt),
                 "learned alone": pairwise_accuracy(learned, R_gt),
                 "hybrid v2": pairwise_accuracy(hybrid, R_gt),
                 "reg geometry only": len(recon.rotations) / len(idx), "focal": recon.focal,
+                "contradicted": checked.settings.get("colmap_contradicted", []),
+                "score gap": checked.settings.get("score_gap"),
+                "colmap used": checked.settings.get("colmap_used"),
                 "view-graph focal": recon.calibrated_focal,
                 "s geometry only": t1 - t0, "s learned": t2 - t1, "s hybrid": t3 - t2})
     return out

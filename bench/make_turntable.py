@@ -98,7 +98,7 @@ def main() -> None:
     for k in range(0, args.views, args.every):
         name = f"{k:02d}.png"
         Image.fromarray(frames[k]).save(args.out / "images" / name)
-        bboxes[name] = [float(v) for v in boxes[k]]
+        bboxes[name] = [float(v) for v in np.clip(boxes[k], 0, args.frame)]  # jitter may overrun
         gt.append({"file": f"images/{name}", "width": args.frame, "height": args.frame,
                    "K": Ks[k].tolist(), "R": R[k].tolist(), "t": [0.0, 0.0, 3.0]})
     (args.out / "bboxes.json").write_text(json.dumps(bboxes))

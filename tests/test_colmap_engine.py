@@ -250,10 +250,11 @@ def test_support_keeps_cameras_the_geometry_pins_down():
 
 
 def test_sift_upsamples_only_small_photos():
-    from relpose_cli.inference.colmap_engine import first_octave
+    from relpose_cli.inference.colmap_engine import UPSAMPLED_SIZE, sift_scale
 
-    assert first_octave([(512, 512)]) == -1 and first_octave([(1000, 1000), (960, 540)]) == -1
-    assert first_octave([(716, 1275)]) == 0 and first_octave([(1064, 1892)]) == 0
+    assert sift_scale([(512, 512)]) == (UPSAMPLED_SIZE, -1)
+    assert sift_scale([(1000, 1000), (960, 540)]) == (UPSAMPLED_SIZE, -1)
+    assert sift_scale([(716, 1275)]) == (1600, 0) and sift_scale([(1064, 1892)]) == (1600, 0)
 
 
 def test_grow_mask_is_a_disc_of_the_margin():

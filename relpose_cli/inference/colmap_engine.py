@@ -29,14 +29,17 @@ from relpose_cli.data.images import MASK_THRESHOLD
 from relpose_cli.log import logger
 
 MAPPERS = ("global", "incremental")
-# SIFT on at most this many pixels on the long side, 8192 features, and COLMAP's upsampled first
-# octave only for photos whose long side (so capped) is under UPSAMPLE_BELOW: the upsampled
+# SIFT on at most MAX_IMAGE_SIZE pixels on the long side, 8192 features, and COLMAP's upsampled
+# first octave only for photos whose long side (so capped) is under UPSAMPLE_BELOW: the upsampled
 # octave is what registers the 512-px renders and the 1000-px gold_cape photos, while on the CO3D
 # frames (1265-1892 px) first octave 0 registered as many images or more at a third of the time
-# (bench/sift_budget.py, bench/feature_region.py, RESULTS.md).
+# (bench/sift_budget.py, bench/feature_region.py, RESULTS.md). Photos that are upsampled are read
+# at most UPSAMPLED_SIZE px on the long side first: on gold_cape (1000 px, 8 cells) and on
+# 1000-px renders (23 cells) that registered as well on average at half the time.
 MAX_IMAGE_SIZE = 1600
 MAX_FEATURES = 8192
 UPSAMPLE_BELOW = 1200
+UPSAMPLED_SIZE = 640
 FIRST_OCTAVE: int | None = None  # None: by the photos' size, as above; a bench may force one
 # RANSAC trials of the two-view verification (COLMAP's cap is 10,000). With one shared camera
 # its verification of 20 gold_cape photos took 26 s, 2.4x the same photos with a camera each,
@@ -122,13 +125,15 @@ def _general_edges(pycolmap, database: Path, index: dict[str, int]) -> list[tupl
     return edges
 
 
-def first_octave(sizes: Sequence[tuple[int, int]]) -> int:
-    """COLMAP's SIFT first octave for photos of `sizes`: -1 (upsampled once) when the longest
-    long side, capped at MAX_IMAGE_SIZE, is under UPSAMPLE_BELOW, else 0."""
+def sift_scale(sizes: Sequence[tuple[int, int]]) -> tuple[int, int]:
+    """(max image size, first octave) of COLMAP's SIFT for photos of `sizes`: (UPSAMPLED_SIZE,
+    -1), the image upsampled once, when the longest long side, capped at MAX_IMAGE_SIZE, is
+    under UPSAMPLE_BELOW, else (MAX_IMAGE_SIZE, 0). FIRST_OCTAVE, when set, forces the octave
+    at MAX_IMAGE_SIZE."""
     if FIRST_OCTAVE is not None:
-        return FIRST_OCTAVE
+        return MAX_IMAGE_SIZE, FIRST_OCTAVE
     longest = min(max(max(s) for s in sizes), MAX_IMAGE_SIZE)
-    return -1 if longest < UPSAMPLE_BELOW else 0
+    return (UPSAMPLED_SIZE, -1) if longest < UPSAMPLE_BELOW else (MAX_IMAGE_SIZE, 0)
 
 
 def grow_mask(mask: np.ndarray, margin: float = MASK_MARGIN) -> np.ndarray:
@@ -250,9 +255,8 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
         if _write_masks(mask_dir, names, sizes, boxes, masks, orientations, mask_margin):
             reader.mask_path = str(mask_dir)
         extraction = pycolmap.FeatureExtractionOptions()
-        extraction.max_image_size = MAX_IMAGE_SIZE
+        extraction.max_image_size, extraction.sift.first_octave = sift_scale(sizes)
         extraction.sift.max_num_features = MAX_FEATURES
-        extraction.sift.first_octave = first_octave(sizes)
         shared = len(set(map(tuple, sizes))) == 1  # one camera needs one image size
         if focal is not None and shared:
             w, h = sizes[0]

@@ -9,7 +9,9 @@ uniform samples each, all scored by the MLP.
 Geometry (`relpose solve --geometry`, relpose_cli.inference.colmap_engine): pycolmap's
 reconstruction of the photos, where it registers at least MIN_REGISTERED of them, gives fixed
 cameras and the learned energies place the rest (`colmap_hybrid_rotations`); with fewer, the
-result is the learned solve bit for bit. `colmap_only_rotations` is the reconstruction alone.
+result is the learned solve bit for bit. Registered cameras the learned model contradicts
+(`learned_check`) are placed like unregistered ones. `colmap_only_rotations` is the
+reconstruction alone.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import torch
 from torch import Tensor
 
 from relpose_cli.errors import RelposeError
+from relpose_cli.inference import learned_check
 from relpose_cli.inference.pairwise import (
     ModelScorer,
     PairwiseTable,
@@ -225,10 +228,13 @@ def colmap_hybrid_rotations(
     samples: int | None = None,
     faithful: bool = False,
     scorer: ModelScorer | None = None,
+    check: bool = True,
     **table_opts,
 ) -> SolveResult:
     """Hybrid v2 (`relpose solve`'s default): COLMAP's cameras kept, the learned energies place
     the rest. scorer: the images' `build_scorer` when it is already built (table_opts unused).
+    check: first drop the cameras the learned model contradicts (`learned_check`); they are
+    placed like unregistered ones.
 
     recon: a `colmap_engine.Reconstruction` of the same N images. The learned solve is
     `estimate_rotations` with the same arguments; with fewer than MIN_REGISTERED registered
@@ -245,14 +251,23 @@ def colmap_hybrid_rotations(
         scorer = build_scorer(model, images, faithful, progress=progress, **table_opts)
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
+    contradicted = (learned_check.contradicted_cameras(scorer, registered)
+                    if check and len(registered) >= MIN_REGISTERED else [])
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
              "colmap_registered": len(registered),
-             "colmap_unsupported": len(recon.unsupported)}  # registered, too little support
+             "colmap_unsupported": len(recon.unsupported),  # registered, too little support
+             "colmap_contradicted": contradicted}  # the learned model's veto (learned_check)
+    for k in contradicted:
+        del registered[k]
+    if contradicted:
+        logger.info("the learned model contradicts %d of the %d registered cameras (images %s); "
+                    "they are placed like unregistered ones", len(contradicted),
+                    len(registered) + len(contradicted), contradicted)
     new = [k for k in range(n) if k not in registered]
-    if len(registered) < MIN_REGISTERED or new:
+    if len(registered) < MIN_REGISTERED or new or check:
         learned = solve_on(scorer, method, seed, iterations, samples, faithful, progress)
         settings = learned.settings
-    else:  # every image registered: the learned solve would be thrown away
+    else:  # every image registered and no check: the learned solve would be thrown away
         settings = _settings(scorer, method, faithful, seed, iterations, samples)
     if len(registered) < MIN_REGISTERED:
         learned.settings.update(extra, colmap_used=False)
@@ -271,6 +286,14 @@ def colmap_hybrid_rotations(
         R = torch.stack([registered[k] for k in range(n)])
     with torch.no_grad():
         history = [float(joint_score(scorer, R))]
+        if check:
+            gap = learned_check.score_gap(scorer, R, learned.rotations.double())
+            extra["score_gap"] = round(gap, 3)
+    if check and gap > learned_check.MAX_SCORE_GAP:
+        logger.info("the learned model scores the cameras with COLMAP's %.2f nats a pair below "
+                    "its own solution: using the learned solve", gap)
+        learned.settings.update(extra, colmap_used=False)
+        return learned
     R = regauge(R)
     settings = {**settings, "new": new, **extra, "colmap_used": True}
     return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)

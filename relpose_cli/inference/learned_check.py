@@ -1,0 +1,81 @@
+"""The learned model's check on a reconstruction's cameras, before hybrid v2 keeps them fixed.
+
+For two registered cameras a and b, the model scores the reconstruction's relative rotation
+R_b R_aᵀ as a log density against the uniform density on SO(3): its energy there minus the log
+of the mean of exp(energy) over the pairwise table's equal-volume grid (an estimate of the
+partition function), averaged over both directions of the pair. A wrong camera (a face of a box
+registered by a homography, a view flipped onto the other side) is typically tens of nats below
+chance where the model has learned the object, while right edges stayed above -3 on every set
+measured, the real photos included, where the model is weak (bench/learned_check.py,
+RESULTS.md). An edge below CONTRADICTED contradicts the geometry; a camera contradicted by more
+than half of the other kept cameras is dropped, the most contradicted first, and the learned
+solve places it like an unregistered one.
+
+Edges the model cannot judge (a view of a box turned by 180°, which the model's own pairwise
+distribution allows too) pass that test. The second test is on the whole solution: when the
+cameras kept still score more than MAX_SCORE_GAP nats per ordered pair below the learned joint
+solution, the model is sure of a different answer and the reconstruction is not used. Where the
+geometry was right this gap stayed below 1 nat on the real photos and below 2 on renders; where
+it was wrong, above 2.9.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor
+
+from relpose_cli.inference.solvers.base import joint_score, score_pairs
+
+CONTRADICTED = -5.0  # nats below the uniform density: the model contradicts the edge
+MAX_SCORE_GAP = 2.5  # nats a pair: the learned solution wins over the kept cameras (see below)
+
+
+def log_density_ratios(scorer, rotations: Mapping[int, Tensor]) -> tuple[list[int], Tensor]:
+    """(cameras, (K, K) float64) of the model's log density ratio of every pair's relative
+    rotation, symmetric, diagonal 0. scorer: a ModelScorer with its table (`energies`)."""
+    keys = sorted(rotations)
+    k = len(keys)
+    out = torch.zeros(k, k, dtype=torch.float64)
+    if k < 2:
+        return keys, out
+    E = scorer.energies
+    log_z = torch.logsumexp(E.double(), -1) - math.log(E.shape[-1])  # (N, N)
+    pairs = [(keys[a], keys[b]) for a in range(k) for b in range(k) if a != b]
+    R = torch.stack([torch.as_tensor(rotations[j], dtype=torch.float64)
+                     @ torch.as_tensor(rotations[i], dtype=torch.float64).T for i, j in pairs])
+    with torch.no_grad():
+        energy = score_pairs(scorer, pairs, R[:, None])[:, 0]
+    index = {c: a for a, c in enumerate(keys)}
+    for (i, j), e in zip(pairs, energy.tolist(), strict=True):
+        out[index[i], index[j]] += 0.5 * (e - float(log_z[i, j]))
+    return keys, out + out.T
+
+
+def contradicted_cameras(scorer, rotations: Mapping[int, Tensor],
+                         threshold: float | None = None) -> list[int]:
+    """The cameras of `rotations` ({index: R_cam_from_world}) the model contradicts (see the
+    module docstring; threshold None: CONTRADICTED), in the order they were dropped."""
+    keys, ratio = log_density_ratios(scorer, rotations)
+    against = ratio < (CONTRADICTED if threshold is None else threshold)
+    alive = list(range(len(keys)))
+    dropped: list[int] = []
+    while len(alive) > 1:
+        sub = against[alive][:, alive].double()
+        share = sub.sum(1) / (len(alive) - 1)
+        worst = max(range(len(alive)),
+                    key=lambda a: (float(share[a]), -float(ratio[alive[a], alive].sum())))
+        if float(share[worst]) <= 0.5:
+            break
+        dropped.append(keys[alive.pop(worst)])
+    return dropped
+
+
+def score_gap(scorer, R_hybrid: Tensor, R_learned: Tensor) -> float:
+    """How far the hybrid's cameras fall below the learned solution in the learned joint score,
+    in nats per ordered pair. Above MAX_SCORE_GAP the model is sure enough of its own
+    solution that the reconstruction is taken to be wrong as a whole."""
+    n = R_hybrid.shape[0]
+    return float(joint_score(scorer, R_learned) - joint_score(scorer, R_hybrid)) / (n * (n - 1))
