@@ -6,9 +6,9 @@ reconstruction runs once, as `relpose solve` runs it; then, on the same pairwise
   that relative rotation right (error < 15°): count and min / median / max of each side;
 - the cameras each threshold drops, and hybrid v2's Acc@30 without the check and with the
   camera check alone at each threshold, beside the learned solve alone;
-- "default": the check as `relpose solve` runs it (CONTRADICTED, then the score-gap rule), and
-  the score gap (nats a pair) of the hybrid's cameras below the learned solution, before the
-  check and after it.
+- the score gap: how far the hybrid's cameras fall below the learned joint solution in the
+  learned joint score (nats per ordered pair), without the check and with it at CONTRADICTED
+  (a fallback rule on it was tried and dropped: RESULTS.md).
 One JSON line per cell with --jsonl; the summary table at the end: mean Acc@30 per set and the
 cells where hybrid falls more than 0.02 below the learned solve.
 
@@ -80,17 +80,16 @@ def run_cell(model, ps, thresholds: list[float], default: float) -> dict:
         pairs = len(ps) * (len(ps) - 1)
         row["score gap"] = float(joint_score(scorer, torch.as_tensor(learned).double())
                                  - joint_score(scorer, plain.rotations.double())) / pairs
-        gap_rule = learned_check.MAX_SCORE_GAP
-        learned_check.MAX_SCORE_GAP = math.inf
         for t in thresholds:
             learned_check.CONTRADICTED = t
             res = colmap_hybrid_rotations(model, images, recon, scorer=scorer)
             row[f"check {t:g}"] = pairwise_accuracy(res.rotations.numpy(), R_gt)[30.0]
             row[f"dropped {t:g}"] = res.settings.get("colmap_contradicted", [])
-        learned_check.MAX_SCORE_GAP, learned_check.CONTRADICTED = gap_rule, default
-        res = colmap_hybrid_rotations(model, images, recon, scorer=scorer)
-        row["default"] = pairwise_accuracy(res.rotations.numpy(), R_gt)[30.0]
-        row["gap after check"] = res.settings.get("score_gap", 0.0)
+            if res.settings.get("colmap_used"):
+                row[f"gap {t:g}"] = float(
+                    joint_score(scorer, torch.as_tensor(learned).double())
+                    - joint_score(scorer, res.rotations.double())) / pairs
+        learned_check.CONTRADICTED = default
     return row
 
 
@@ -104,7 +103,7 @@ def main() -> None:
     torch.set_num_threads(2)
     model = load_model(None)
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores\n")
-    cols = ["hybrid"] + [f"check {t:g}" for t in thresholds] + ["default"]
+    cols = ["hybrid"] + [f"check {t:g}" for t in thresholds]
     print("| set | N | draw | kept | right edges (n: min / median / max) | wrong edges | "
           "learned | " + " | ".join(cols) + f" | dropped at {default:g} | "
           "score gap before / after |")
@@ -122,7 +121,7 @@ def main() -> None:
               f"{row['wrong edges']} | {100 * row['learned']:.1f} | "
               + " | ".join(f"{100 * row[c]:.1f}" for c in cols)
               + f" | {row.get(f'dropped {default:g}', [])} | "
-              f"{row['score gap']:.2f} / {row['gap after check']:.2f} |",
+              f"{row['score gap']:.2f} / {row.get(f'gap {default:g}', 0.0):.2f} |",
               flush=True)
     print("\n| set | cells | learned | " + " | ".join(cols) + " |")
     print("|---|---|---|" + "---|" * len(cols))

@@ -122,7 +122,6 @@ def test_hybrid_keeps_the_registered_cameras_and_places_the_rest(model):
 
 def test_hybrid_with_every_image_registered_is_colmaps_cameras_without_a_learned_solve(
         model, monkeypatch):
-    """Without the learned check (which compares the cameras with the learned solution)."""
     images = _images()
     recon = Reconstruction({k: TRUTH[k] for k in range(4)}, 500.0)
 
@@ -131,7 +130,7 @@ def test_hybrid_with_every_image_registered_is_colmaps_cameras_without_a_learned
 
     monkeypatch.setattr(pl, "solve_on", no_solve)
     with torch.no_grad():
-        res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, check=False, **TABLE)
+        res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, **TABLE)
     assert res.settings["colmap_used"] and res.settings["new"] == []
     assert res.settings["method"] == "coordinate-ascent"
     assert relative_rotation_errors(res.rotations, TRUTH[:4]).max() < 1e-6

@@ -89,7 +89,6 @@ def test_the_hybrid_places_contradicted_cameras_like_unregistered_ones(monkeypat
     images = torch.randn(4, 3, 32, 32, generator=torch.Generator().manual_seed(0))
     recon = Reconstruction({k: TRUTH[k].numpy() for k in range(4)}, 500.0)
     monkeypatch.setattr(lc, "contradicted_cameras", lambda scorer, cams: [2])
-    monkeypatch.setattr(lc, "MAX_SCORE_GAP", math.inf)
     table = {"level": 2, "coarse_level": 1, "top_cells": 8}
     with torch.no_grad():
         res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, **table)
@@ -98,27 +97,3 @@ def test_the_hybrid_places_contradicted_cameras_like_unregistered_ones(monkeypat
     assert res.settings["colmap_contradicted"] == [2] and res.settings["new"] == [2]
     assert unchecked.settings["colmap_contradicted"] == [] and unchecked.settings["new"] == []
 
-
-def test_score_gap_is_the_learned_score_lost_per_pair():
-    scorer = PeakedScorer(20.0)
-    right = TRUTH.clone()
-    wrong = TRUTH.clone()
-    wrong[4] = _turned(TRUTH[4], 90.0)
-    assert lc.score_gap(scorer, right, right) == 0.0
-    # camera 4 is on 8 of the 20 ordered pairs, each losing kappa · (1 − cos 90°) = 20 nats
-    assert lc.score_gap(scorer, wrong, right) == pytest.approx(8 * 20.0 / 20)
-
-
-def test_a_hybrid_far_below_the_learned_score_is_the_learned_solve(monkeypatch):
-    from relpose_cli.model.relpose import tiny_model
-
-    model = tiny_model(32).eval()
-    images = torch.randn(4, 3, 32, 32, generator=torch.Generator().manual_seed(0))
-    recon = Reconstruction({k: TRUTH[k].numpy() for k in range(3)}, 500.0)
-    table = {"level": 2, "coarse_level": 1, "top_cells": 8}
-    monkeypatch.setattr(lc, "MAX_SCORE_GAP", -math.inf)  # any gap is too far
-    with torch.no_grad():
-        learned = pl.estimate_rotations(model, images, seed=0, **table)
-        res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, **table)
-    assert not res.settings["colmap_used"] and "score_gap" in res.settings
-    assert torch.equal(res.rotations, learned.rotations)

@@ -5,18 +5,17 @@ R_b R_aᵀ as a log density against the uniform density on SO(3): its energy the
 of the mean of exp(energy) over the pairwise table's equal-volume grid (an estimate of the
 partition function), averaged over both directions of the pair. A wrong camera (a face of a box
 registered by a homography, a view flipped onto the other side) is typically tens of nats below
-chance where the model has learned the object, while right edges stayed above -3 on every set
-measured, the real photos included, where the model is weak (bench/learned_check.py,
+chance where the model has learned the object, while right edges stayed above -3.5 on every
+set measured, the real photos included, where the model is weak (bench/learned_check.py,
 RESULTS.md). An edge below CONTRADICTED contradicts the geometry; a camera contradicted by more
 than half of the other kept cameras is dropped, the most contradicted first, and the learned
 solve places it like an unregistered one.
 
 Edges the model cannot judge (a view of a box turned by 180°, which the model's own pairwise
-distribution allows too) pass that test. The second test is on the whole solution: when the
-cameras kept still score more than MAX_SCORE_GAP nats per ordered pair below the learned joint
-solution, the model is sure of a different answer and the reconstruction is not used. Where the
-geometry was right this gap stayed below 1 nat on the real photos and below 2 on renders; where
-it was wrong, above 2.9.
+distribution allows too) pass. A check on the whole solution was tried and dropped: falling
+back to the learned solve when the kept cameras score far below the learned joint solution
+fixed validation renders, but on real photos where the model is confidently wrong (CO3D
+backpack frames that COLMAP gets right) it threw the right geometry away (RESULTS.md).
 """
 
 from __future__ import annotations
@@ -27,10 +26,9 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from relpose_cli.inference.solvers.base import joint_score, score_pairs
+from relpose_cli.inference.solvers.base import score_pairs
 
 CONTRADICTED = -5.0  # nats below the uniform density: the model contradicts the edge
-MAX_SCORE_GAP = 2.5  # nats a pair: the learned solution wins over the kept cameras (see below)
 
 
 def log_density_ratios(scorer, rotations: Mapping[int, Tensor]) -> tuple[list[int], Tensor]:
@@ -72,10 +70,3 @@ def contradicted_cameras(scorer, rotations: Mapping[int, Tensor],
         dropped.append(keys[alive.pop(worst)])
     return dropped
 
-
-def score_gap(scorer, R_hybrid: Tensor, R_learned: Tensor) -> float:
-    """How far the hybrid's cameras fall below the learned solution in the learned joint score,
-    in nats per ordered pair. Above MAX_SCORE_GAP the model is sure enough of its own
-    solution that the reconstruction is taken to be wrong as a whole."""
-    n = R_hybrid.shape[0]
-    return float(joint_score(scorer, R_learned) - joint_score(scorer, R_hybrid)) / (n * (n - 1))

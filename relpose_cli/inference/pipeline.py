@@ -264,10 +264,10 @@ def colmap_hybrid_rotations(
                     "they are placed like unregistered ones", len(contradicted),
                     len(registered) + len(contradicted), contradicted)
     new = [k for k in range(n) if k not in registered]
-    if len(registered) < MIN_REGISTERED or new or check:
+    if len(registered) < MIN_REGISTERED or new:
         learned = solve_on(scorer, method, seed, iterations, samples, faithful, progress)
         settings = learned.settings
-    else:  # every image registered and no check: the learned solve would be thrown away
+    else:  # every image registered: the learned solve would be thrown away
         settings = _settings(scorer, method, faithful, seed, iterations, samples)
     if len(registered) < MIN_REGISTERED:
         learned.settings.update(extra, colmap_used=False)
@@ -286,14 +286,6 @@ def colmap_hybrid_rotations(
         R = torch.stack([registered[k] for k in range(n)])
     with torch.no_grad():
         history = [float(joint_score(scorer, R))]
-        if check:
-            gap = learned_check.score_gap(scorer, R, learned.rotations.double())
-            extra["score_gap"] = round(gap, 3)
-    if check and gap > learned_check.MAX_SCORE_GAP:
-        logger.info("the learned model scores the cameras with COLMAP's %.2f nats a pair below "
-                    "its own solution: using the learned solve", gap)
-        learned.settings.update(extra, colmap_used=False)
-        return learned
     R = regauge(R)
     settings = {**settings, "new": new, **extra, "colmap_used": True}
     return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)
