@@ -35,7 +35,7 @@ MAPPERS = ("global", "incremental")
 # frames (1265-1892 px) first octave 0 registered as many images or more at a third of the time
 # (bench/sift_budget.py, bench/feature_region.py, RESULTS.md). Photos that are upsampled are read
 # at most UPSAMPLED_SIZE px on the long side first: on gold_cape (1000 px, 8 cells) and on
-# 1000-px renders (23 cells) that registered as well on average at half the time.
+# 1000-px renders (24 cells) that registered as well on average at half the time.
 MAX_IMAGE_SIZE = 1600
 MAX_FEATURES = 8192
 UPSAMPLE_BELOW = 1200
