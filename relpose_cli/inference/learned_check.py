@@ -5,11 +5,12 @@ R_b R_aᵀ as a log density against the uniform density on SO(3): its energy the
 of the mean of exp(energy) over the pairwise table's equal-volume grid (an estimate of the
 partition function), averaged over both directions of the pair. A wrong camera (a face of a box
 registered by a homography, a view flipped onto the other side) is typically tens of nats below
-chance where the model has learned the object, while right edges stayed above -3.5 on every
-set measured, the real photos included, where the model is weak (bench/learned_check.py,
-RESULTS.md). An edge below CONTRADICTED contradicts the geometry; a camera contradicted by more
-than half of the other kept cameras is dropped, the most contradicted first, and the learned
-solve places it like an unregistered one.
+chance where the model has learned the object. Right edges mostly stay near or above chance,
+but not always: on CO3D backpack frames, where the model is confidently wrong, some reached
+-7 (bench/learned_check.py, RESULTS.md). So one edge is not enough: an edge below CONTRADICTED
+contradicts the geometry, and only a camera contradicted by more than half of the other kept
+cameras is dropped, the most contradicted first; the learned solve places it like an
+unregistered one.
 
 Edges the model cannot judge (a view of a box turned by 180°, which the model's own pairwise
 distribution allows too) pass. A check on the whole solution was tried and dropped: falling
