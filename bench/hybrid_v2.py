@@ -178,7 +178,6 @@ def run_draw(src, idx, model) -> dict:
                 "hybrid v2": pairwise_accuracy(hybrid, R_gt),
                 "reg geometry only": len(recon.rotations) / len(idx), "focal": recon.focal,
                 "contradicted": checked.settings.get("colmap_contradicted", []),
-                "score gap": checked.settings.get("score_gap"),
                 "colmap used": checked.settings.get("colmap_used"),
                 "view-graph focal": recon.calibrated_focal,
                 "s geometry only": t1 - t0, "s learned": t2 - t1, "s hybrid": t3 - t2})

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from collections import defaultdict
@@ -34,6 +33,7 @@ from hybrid_v2 import cell_arguments, linked_cells  # noqa: E402
 
 from relpose_cli.data.folder import keypoint_region, load_crops  # noqa: E402
 from relpose_cli.data.images import to_tensor  # noqa: E402
+from relpose_cli.eval.metrics import rotation_errors  # noqa: E402
 from relpose_cli.inference import learned_check  # noqa: E402
 from relpose_cli.inference.colmap_engine import reconstruct  # noqa: E402
 from relpose_cli.inference.pipeline import (  # noqa: E402
@@ -44,10 +44,6 @@ from relpose_cli.inference.pipeline import (  # noqa: E402
 )
 from relpose_cli.inference.solvers.base import joint_score  # noqa: E402
 from relpose_cli.model.weights import load_model  # noqa: E402
-
-
-def _angle(R: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
 def _spread(values: list[float]) -> str:
@@ -69,26 +65,27 @@ def run_cell(model, ps, thresholds: list[float], default: float) -> dict:
     right, wrong = [], []
     for a, i in enumerate(keys):
         for b, j in enumerate(keys[a + 1:], a + 1):
-            rel = recon.rotations[j] @ recon.rotations[i].T
-            err = _angle(rel @ (R_gt[j] @ R_gt[i].T).T)
+            err = rotation_errors(recon.rotations[j] @ recon.rotations[i].T,
+                                  R_gt[j] @ R_gt[i].T)
             (right if err < 15 else wrong).append(float(ratio[a, b]))
     row = {"n": len(ps), "kept": keys, "right edges": _spread(right),
            "wrong edges": _spread(wrong), "learned": pairwise_accuracy(learned, R_gt)[30.0]}
     with torch.no_grad():
         plain = colmap_hybrid_rotations(model, images, recon, scorer=scorer, check=False)
         row["hybrid"] = pairwise_accuracy(plain.rotations.numpy(), R_gt)[30.0]
-        pairs = len(ps) * (len(ps) - 1)
-        row["score gap"] = float(joint_score(scorer, torch.as_tensor(learned).double())
-                                 - joint_score(scorer, plain.rotations.double())) / pairs
+        best = float(joint_score(scorer, torch.as_tensor(learned).double()))
+
+        def gap(R: torch.Tensor) -> float:  # learned joint score lost, nats per ordered pair
+            return (best - float(joint_score(scorer, R.double()))) / (len(ps) * (len(ps) - 1))
+
+        row["score gap"] = gap(plain.rotations)
         for t in thresholds:
             learned_check.CONTRADICTED = t
             res = colmap_hybrid_rotations(model, images, recon, scorer=scorer)
             row[f"check {t:g}"] = pairwise_accuracy(res.rotations.numpy(), R_gt)[30.0]
             row[f"dropped {t:g}"] = res.settings.get("colmap_contradicted", [])
             if res.settings.get("colmap_used"):
-                row[f"gap {t:g}"] = float(
-                    joint_score(scorer, torch.as_tensor(learned).double())
-                    - joint_score(scorer, res.rotations.double())) / pairs
+                row[f"gap {t:g}"] = gap(res.rotations)
         learned_check.CONTRADICTED = default
     return row
 
@@ -112,7 +109,6 @@ def main() -> None:
     for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws,
                                                 reference=args.reference):
         row = {"set": label_set, "draw": label, **run_cell(model, ps, thresholds, default)}
-        learned_check.CONTRADICTED = default
         by_set[label_set].append(row)
         if args.jsonl:
             with args.jsonl.open("a") as f:

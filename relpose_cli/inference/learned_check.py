@@ -53,12 +53,11 @@ def log_density_ratios(scorer, rotations: Mapping[int, Tensor]) -> tuple[list[in
     return keys, out + out.T
 
 
-def contradicted_cameras(scorer, rotations: Mapping[int, Tensor],
-                         threshold: float | None = None) -> list[int]:
+def contradicted_cameras(scorer, rotations: Mapping[int, Tensor]) -> list[int]:
     """The cameras of `rotations` ({index: R_cam_from_world}) the model contradicts (see the
-    module docstring; threshold None: CONTRADICTED), in the order they were dropped."""
+    module docstring), in the order they were dropped."""
     keys, ratio = log_density_ratios(scorer, rotations)
-    against = ratio < (CONTRADICTED if threshold is None else threshold)
+    against = ratio < CONTRADICTED
     alive = list(range(len(keys)))
     dropped: list[int] = []
     while len(alive) > 1:
