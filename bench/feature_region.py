@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hybrid_v2 import cell_arguments, geometry_scores, linked_cells  # noqa: E402
 
-from relpose_cli.data.folder import crop_boxes, load_crops  # noqa: E402
+from relpose_cli.data.folder import crop_boxes  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
 
 CONFIGS = [  # (keypoints from, max features, first octave)
@@ -57,7 +57,7 @@ def main() -> None:
     print("|---|---|---|" + "---|" * len(CONFIGS))
     for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws,
                                                 reference=args.reference):
-        boxes = crop_boxes(ps, load_crops(ps, 224))
+        boxes = crop_boxes(ps)
         row = []
         for region, features, octave in CONFIGS:
             r = run(ps, boxes, region, features, octave)

@@ -163,7 +163,7 @@ def run_draw(src, idx, model) -> dict:
             R, share = plain[mapper]
             out[name], out[f"reg {name}"] = pairwise_accuracy(R, R_gt), share
         t0 = time.perf_counter()
-        boxes, masks = keypoint_region(ps, crops)  # as `relpose solve` (no EXIF focal here)
+        boxes, masks = keypoint_region(ps)  # as `relpose solve` (no EXIF focal here)
         recon = reconstruct(ps.paths, ps.sizes, boxes, ps.orientations, masks=masks)
         t1 = time.perf_counter()
         with torch.no_grad():

@@ -59,7 +59,7 @@ def run_cell(model, ps, thresholds: list[float], default: float) -> dict:
     with torch.no_grad():
         scorer = build_scorer(model, images)
         learned = solve_on(scorer).rotations.numpy()
-    boxes, masks = keypoint_region(ps, crops)
+    boxes, masks = keypoint_region(ps)
     recon = reconstruct(ps.paths, ps.sizes, boxes, ps.orientations, masks=masks)
     keys, ratio = learned_check.log_density_ratios(scorer, recon.rotations)
     right, wrong = [], []

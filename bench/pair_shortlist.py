@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hybrid_v2 import cell_arguments, geometry_scores, linked_cells  # noqa: E402
 
-from relpose_cli.data.folder import keypoint_region, load_crops  # noqa: E402
+from relpose_cli.data.folder import keypoint_region  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
 from relpose_cli.inference import pair_shortlist as sl  # noqa: E402
 
@@ -86,7 +86,7 @@ def main() -> None:
     print("|---|---|---|" + "---|" * len(CONFIGS))
     for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws,
                                                 reference=args.reference):
-        region = keypoint_region(ps, load_crops(ps, 224))
+        region = keypoint_region(ps)
         out = []
         for name, share, per_image in CONFIGS:
             r = {"set": label_set, "n": n, "draw": label, "config": name,

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from colmap_paths import timed_pipeline  # noqa: E402  (extract, match, map, timed)
 from hybrid_v2 import cell_arguments, geometry_scores, linked_cells  # noqa: E402
 
-from relpose_cli.data.folder import crop_boxes, load_crops  # noqa: E402
+from relpose_cli.data.folder import crop_boxes  # noqa: E402
 from relpose_cli.inference import colmap_engine as ce  # noqa: E402
 
 BUDGETS = [(1600, 8192, -1), (1600, 8192, 0), (1000, 4096, 0), (800, 4096, 0)]
@@ -69,7 +69,7 @@ def main() -> None:
     cell_arguments(ap, "5,10,20", 1, reference=False)
     args = ap.parse_args()
     for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws):
-        boxes = crop_boxes(ps, load_crops(ps, 224))
+        boxes = crop_boxes(ps)
         R_gt = np.stack([ps.gt[name].R for name in ps.names])
         for size, features, octave in BUDGETS:
             reg, (te, tm, tmap) = run(pycolmap, ps, boxes, size, features, octave)

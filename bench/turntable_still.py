@@ -171,7 +171,7 @@ def score(rotations: dict[int, np.ndarray], truth: list[np.ndarray]) -> dict[str
 
 def solve(folder: Path, n: int, mode: str, margin: float, seed: int) -> dict:
     """Reconstruct n evenly spaced photos of a posed folder with masks one way -> scores."""
-    from relpose_cli.data.folder import crop_boxes, load_crops, load_photo_set
+    from relpose_cli.data.folder import crop_boxes, load_photo_set
     from relpose_cli.inference.colmap_engine import reconstruct
 
     ps = load_photo_set(folder)  # finds masks/ and takes the boxes from them, as `solve` does
@@ -180,8 +180,7 @@ def solve(folder: Path, n: int, mode: str, margin: float, seed: int) -> dict:
     sizes = [ps.sizes[k] for k in keep]
     boxes = masks = None
     if mode == "box":
-        crops = load_crops(ps, 64)
-        boxes = [crop_boxes(ps, crops)[k] for k in keep]
+        boxes = [crop_boxes(ps)[k] for k in keep]
     elif mode == "mask":
         masks = [ps.mask_paths[k] for k in keep]
     t0 = time.perf_counter()

@@ -38,7 +38,7 @@ def test_no_common_background_says_nothing(tmp_path):
 
 
 def test_keypoints_on_the_object_only_on_a_still_background(tmp_path):
-    from relpose_cli.data.folder import keypoint_region, load_crops, load_photo_set
+    from relpose_cli.data.folder import keypoint_region, load_photo_set
 
     for still in (True, False):
         root = tmp_path / str(still)
@@ -49,7 +49,7 @@ def test_keypoints_on_the_object_only_on_a_still_background(tmp_path):
         for k in range(4):
             Image.fromarray(mask).save(root / "masks" / f"{k}.png")
         ps = load_photo_set(root)
-        boxes, masks = keypoint_region(ps, load_crops(ps, 64))
+        boxes, masks = keypoint_region(ps)
         if still:
             assert masks is not None and [m.name for m in masks] == [f"{k}.png" for k in range(4)]
             assert boxes is not None and len(boxes) == 4

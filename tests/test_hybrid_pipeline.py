@@ -297,13 +297,35 @@ def test_load_models_skips_the_network_for_geometry_only(monkeypatch):
     assert eval_cmd._load_models(("hybrid",), None, None) == ("net", None)
 
 
-def test_reconstruction_beside_the_table_returns_both_and_reraises_its_error():
-    from relpose_cli.cli.solve_cmd import _beside
+def test_reconstruction_beside_the_model_returns_its_value_and_reraises_its_error():
+    import threading
 
-    assert _beside(lambda: "colmap", lambda: "table") == ("colmap", "table")
+    from relpose_cli.cli.solve_cmd import _Beside
+
+    started = threading.Event()
+    job = _Beside(lambda: started.wait(5) and "colmap")
+    assert started.set() is None and job.result() == "colmap"
 
     def fails():
         raise RelposeError("broken")
 
+    job = _Beside(fails)
     with pytest.raises(RelposeError, match="broken"):
-        _beside(fails, lambda: "table")
+        job.result()
+
+
+def test_solve_starts_the_geometry_before_it_imports_torch():
+    """`relpose solve`'s reconstruction runs beside the torch import: nothing the command
+    needs before the model is loaded may import torch."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from relpose_cli.cli import solve_cmd\n"
+            "from relpose_cli.data import autobox, folder\n"
+            "from relpose_cli.export import json_io\n"
+            "from relpose_cli.inference import colmap_engine, focal_calibration, pair_shortlist\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"

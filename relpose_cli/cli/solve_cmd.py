@@ -9,18 +9,16 @@ from pathlib import Path
 from typing import Annotated, TypeVar
 
 import numpy as np
-import torch
 import typer
 from rich.table import Table
 
 from relpose_cli.cli.common import console, handle_errors, progress
 from relpose_cli.errors import RelposeError
-from relpose_cli.inference.solvers import METHODS
+from relpose_cli.inference.methods import METHODS
 
 GEOMETRY_CROP = 32  # crop size under --geometry only (no network looks at the crops)
 GEOMETRY_MODES = ("auto", "off", "only")
 T = TypeVar("T")
-U = TypeVar("U")
 
 
 def _check_parent(path: Path | None, what: str) -> None:
@@ -67,7 +65,7 @@ def known_focal(photo_set, focal: float | None) -> tuple[np.ndarray | None, str]
     return None, "default"
 
 
-def _reconstruction(photo_set, crops, prior: np.ndarray | None, seed: int, bar):
+def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar):
     """pycolmap's reconstruction of the photos: keypoints on the whole photos (on the object
     only when the background stands still), the shared camera started at a known focal."""
     from relpose_cli.data.folder import keypoint_region
@@ -77,31 +75,35 @@ def _reconstruction(photo_set, crops, prior: np.ndarray | None, seed: int, bar):
     start = None  # one shared camera takes one focal: a known one when the photos agree on it
     if prior is not None and np.ptp(prior) <= 0.01 * np.median(prior):
         start = float(np.median(prior))
-    boxes, masks = keypoint_region(photo_set, crops)
+    boxes, masks = keypoint_region(photo_set)
     recon = reconstruct(photo_set.paths, photo_set.sizes, boxes, photo_set.orientations,
                         seed=seed, masks=masks, focal=start)
     bar.update(task, total=1, completed=1)
     return recon
 
 
-def _beside(work: Callable[[], T], other: Callable[[], U]) -> tuple[T, U]:
-    """(work(), other()) with `work` in a daemon thread while `other` runs here. pycolmap
-    releases the GIL, so the reconstruction and the model's pairwise table share the cores."""
-    done: dict[str, object] = {}
+class _Beside:
+    """`work()` started in a daemon thread now, its value (or its exception) at `result()`.
+    OpenCV and pycolmap release the GIL, so the reconstruction shares the cores with the torch
+    import, the model and its pairwise table, which run meanwhile in the caller's thread."""
 
-    def run() -> None:
-        try:
-            done["value"] = work()
-        except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
-            done["error"] = e
+    def __init__(self, work: Callable[[], T]) -> None:
+        self._done: dict[str, object] = {}
 
-    thread = threading.Thread(target=run, name="colmap", daemon=True)
-    thread.start()
-    mine = other()
-    thread.join()
-    if "error" in done:
-        raise done["error"]  # type: ignore[misc]
-    return done["value"], mine  # type: ignore[return-value]
+        def run() -> None:
+            try:
+                self._done["value"] = work()
+            except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
+                self._done["error"] = e
+
+        self._thread = threading.Thread(target=run, name="colmap", daemon=True)
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        if "error" in self._done:
+            raise self._done["error"]  # type: ignore[misc]
+        return self._done["value"]
 
 
 def _final_focal(photo_set, recon, prior: np.ndarray | None, source: str
@@ -139,6 +141,8 @@ def _gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
 
 
 def _report(cams, acc: dict[float, float] | None, focal_source: str) -> None:
+    import torch
+
     from relpose_cli.geometry.cameras import DEFAULT_FOV_DEG
     from relpose_cli.geometry.rotations import euler_yaw_pitch_roll
 
@@ -230,19 +234,11 @@ def command(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
     """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""
+    # torch is imported only once the photos' geometry runs beside it (`_Beside`)
     from relpose_cli.data.autobox import check_mode
     from relpose_cli.data.folder import image_boxes, load_crops, load_photo_set, write_bboxes
-    from relpose_cli.data.images import to_tensor
     from relpose_cli.export.json_io import read_cameras, write_cameras
     from relpose_cli.geometry.cameras import Cameras
-    from relpose_cli.inference.pipeline import (
-        build_scorer,
-        colmap_hybrid_rotations,
-        colmap_only_rotations,
-        estimate_rotations,
-        register_rotations,
-    )
-    from relpose_cli.model.weights import load_model, model_id
 
     _validate(method, iterations, samples, distance, focal, grid_level, coarse_level)
     geometry = {"colmap": "auto"}.get(geometry, geometry)  # the name it had while experimental
@@ -260,29 +256,42 @@ def command(
         raise RelposeError(f"--colmap {colmap} exists and is not a folder")
     old = read_cameras(register) if register is not None else None
     photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks, box=box)
-    # --geometry only needs no network: the crops only give the boxes (and N) then
-    model = load_model(weights) if geometry != "only" else None
-    crops = load_crops(photo_set, model.image_size if model is not None else GEOMETRY_CROP)
-    images = to_tensor([c.image for c in crops])
-    widths = [c.width for c in crops]
-    heights = [c.height for c in crops]
-    solve_opts = {"method": method, "seed": seed, "iterations": iterations, "samples": samples,
-                  "faithful": faithful, "level": grid_level}
-    if coarse_level is not None:
-        solve_opts["coarse_level"] = None if coarse_level == grid_level else coarse_level
     prior, focal_source = known_focal(photo_set, focal)
 
     with progress(quiet) as bar:
         recon = None
-        if old is None and geometry == "auto":
-            recon, scorer = _beside(
-                lambda: _reconstruction(photo_set, crops, prior, seed, bar),
-                lambda: build_scorer(model, images, faithful, grid_level,
-                                     solve_opts.get("coarse_level", -1), progress=bar))
+        colmap_job = (_Beside(lambda: _reconstruction(photo_set, prior, seed, bar))
+                      if old is None and geometry != "off" else None)
+        import torch
+
+        from relpose_cli.data.images import to_tensor
+        from relpose_cli.inference.pipeline import (
+            build_scorer,
+            colmap_hybrid_rotations,
+            colmap_only_rotations,
+            estimate_rotations,
+            register_rotations,
+        )
+        from relpose_cli.model.weights import load_model, model_id
+
+        # --geometry only needs no network: the crops only give N and the sizes then
+        model = load_model(weights) if geometry != "only" else None
+        crops = load_crops(photo_set, model.image_size if model is not None else GEOMETRY_CROP)
+        images = to_tensor([c.image for c in crops])
+        widths = [c.width for c in crops]
+        heights = [c.height for c in crops]
+        solve_opts = {"method": method, "seed": seed, "iterations": iterations,
+                      "samples": samples, "faithful": faithful, "level": grid_level}
+        if coarse_level is not None:
+            solve_opts["coarse_level"] = None if coarse_level == grid_level else coarse_level
+        if colmap_job is not None and geometry == "auto":
+            scorer = build_scorer(model, images, faithful, grid_level,
+                                  solve_opts.get("coarse_level", -1), progress=bar)
+            recon = colmap_job.result()
             res = colmap_hybrid_rotations(model, images, recon, progress=bar, scorer=scorer,
                                           **solve_opts)
-        elif geometry == "only":
-            recon = _reconstruction(photo_set, crops, prior, seed, bar)
+        elif colmap_job is not None:
+            recon = colmap_job.result()
             res = colmap_only_rotations(recon, len(photo_set))
         elif old is None:
             res = estimate_rotations(model, images, progress=bar, **solve_opts)

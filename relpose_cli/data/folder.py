@@ -27,6 +27,7 @@ from PIL import Image
 from relpose_cli.data.autobox import auto_boxes
 from relpose_cli.data.autobox import check_mode as check_box_mode
 from relpose_cli.data.images import (
+    CROP_SCALE,
     Box,
     Crop,
     check_box,
@@ -36,6 +37,7 @@ from relpose_cli.data.images import (
     orient_box,
     read_image,
     read_mask,
+    square_box,
 )
 from relpose_cli.errors import RelposeError
 from relpose_cli.log import logger
@@ -367,7 +369,7 @@ def load_photo_set(
                     orientations=orients, box_sources=sources, mask_paths=mask_paths)
 
 
-def load_crops(photo_set: PhotoSet, size: int, scale: float = 1.15) -> list[Crop]:
+def load_crops(photo_set: PhotoSet, size: int, scale: float = CROP_SCALE) -> list[Crop]:
     """Read every photo and cut its (size, size, 3) network crop (whole image without a box)."""
     crops = []
     for k, (p, n) in enumerate(zip(photo_set.paths, photo_set.names, strict=True)):
@@ -385,16 +387,18 @@ def thumbnail(path: str | Path, max_side: int = 128) -> np.ndarray:
     return np.asarray(img)
 
 
-def crop_boxes(photo_set: PhotoSet, crops: list[Crop]) -> list[Box | None] | None:
-    """Each crop's square box for photos that have an object box, None (the whole photo) for
-    the others; None when no photo has one."""
+def crop_boxes(photo_set: PhotoSet, scale: float = CROP_SCALE) -> list[Box | None] | None:
+    """The square box each network crop is cut from (`load_crops`, `images.make_crop`) for
+    photos that have an object box, None (the whole photo) for the others; None when no photo
+    has one. Computed from the boxes alone, without reading the photos."""
     if photo_set.boxes is None or all(b is None for b in photo_set.boxes):
         return None
-    return [c.box if b is not None else None
-            for c, b in zip(crops, photo_set.boxes, strict=True)]
+    return [None if b is None else square_box(check_box(b, w, h, n), scale)
+            for b, (w, h), n in zip(photo_set.boxes, photo_set.sizes, photo_set.names,
+                                    strict=True)]
 
 
-def keypoint_region(photo_set: PhotoSet, crops: list[Crop]
+def keypoint_region(photo_set: PhotoSet
                     ) -> tuple[list[Box | None] | None, list[Path | None] | None]:
     """Where COLMAP looks for keypoints: (boxes, masks) for `colmap_engine.reconstruct`.
 
@@ -406,7 +410,7 @@ def keypoint_region(photo_set: PhotoSet, crops: list[Crop]
     masks where the set has them (None for photos without one), and each crop's square box."""
     from relpose_cli.data.background import still_background
 
-    boxes = crop_boxes(photo_set, crops)
+    boxes = crop_boxes(photo_set)
     if boxes is None or not still_background(photo_set.paths, photo_set.sizes, photo_set.boxes):
         return None, None
     logger.info("the background stands still (a turntable): features on the object only")

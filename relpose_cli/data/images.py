@@ -20,13 +20,15 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from PIL import Image, ImageOps, UnidentifiedImageError
-from torch import Tensor
 
 from relpose_cli.errors import RelposeError
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -308,6 +310,8 @@ def make_crop(
 
 def to_tensor(crops: Sequence[np.ndarray]) -> Tensor:
     """List of (S, S, 3) uint8 crops -> (N, 3, S, S) float32, ImageNet-normalised."""
+    import torch  # here, so reading photos (and `relpose solve`'s geometry) needs no torch
+
     if len(crops) == 0:
         raise RelposeError("no images to convert")
     arr = np.stack([np.asarray(c) for c in crops]).astype(np.float32) / 255.0
