@@ -10,7 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
-from relpose_cli.data.folder import displayed_mask, keypoint_region, load_crops, load_photo_set
+from relpose_cli.data.folder import displayed_mask, keypoint_region, load_photo_set
 from relpose_cli.data.images import mask_box, orient_box
 from relpose_cli.geometry.rotations import random_rotations
 from relpose_cli.inference.colmap_engine import (
@@ -112,12 +112,18 @@ def still_turntable(tmp_path_factory) -> tuple[list[Path], list[np.ndarray], lis
     return paths, masks, Rs
 
 
-def test_reconstruction_of_rendered_views_matches_the_truth(turntable):
+@pytest.mark.parametrize(("extractor", "tolerance"), [("colmap", 2.0), ("opencv", 3.0)])
+def test_reconstruction_of_rendered_views_matches_the_truth(turntable, extractor, tolerance,
+                                                             monkeypatch):
+    from relpose_cli.inference import colmap_engine
+
+    monkeypatch.setattr(colmap_engine, "EXTRACTOR", extractor)
     paths, truth = turntable
     rec = reconstruct(paths, [(384, 384)] * len(paths))
     assert len(rec.rotations) >= 5
     errors = _relative_errors(rec.rotations, truth)
-    assert max(errors) < 2.0
+    assert max(errors) < tolerance
+    assert rec.verified_edges >= 1
     assert rec.focal == pytest.approx(420, rel=0.1)  # one shared camera, focal refined
 
 
@@ -148,21 +154,21 @@ def test_shortlisted_pairs_reconstruct_the_same_cameras(turntable, monkeypatch):
 
 
 def test_database_ids_follow_the_photo_order(turntable, monkeypatch):
-    """The mappers' results depend on image ids; the extractor's threads would hand them out
-    as images finish, so runs on the same photos differed. Ids are fixed before extraction."""
+    """The mappers' results depend on image ids; pycolmap's extractor threads would hand them
+    out as images finish, so runs on the same photos differed. Ids are fixed before extraction."""
     import pycolmap
 
     paths, _ = turntable
     seen = []
-    real = pycolmap.extract_features
+    real = pycolmap.match_exhaustive
 
-    def spy(database, image_path, **kwargs):
-        real(database, image_path, **kwargs)
+    def spy(database, **kwargs):
         db = pycolmap.Database.open(database)
         seen.extend((im.image_id, im.name) for im in db.read_all_images())
         db.close()
+        return real(database, **kwargs)
 
-    monkeypatch.setattr(pycolmap, "extract_features", spy)
+    monkeypatch.setattr(pycolmap, "match_exhaustive", spy)
     reconstruct(paths, [(384, 384)] * len(paths))
     names = [name for _, name in sorted(seen)]
     assert len(names) == len(paths) and names == sorted(names)
@@ -218,7 +224,7 @@ def test_failing_reconstruction_is_one_warning_and_no_cameras(monkeypatch, caplo
     def broken(*args, **kwargs):
         raise RuntimeError("database is locked")
 
-    monkeypatch.setattr(pycolmap, "extract_features", broken)
+    monkeypatch.setattr(pycolmap, "import_images", broken)
     paths = _blank_photos(tmp_path, 3, 16)
     with caplog.at_level(logging.WARNING, logger="relpose"):
         rec = reconstruct(paths, [(16, 16)] * 3)
@@ -247,6 +253,25 @@ def test_support_keeps_cameras_the_geometry_pins_down():
              (5, 9, 500)]  # 9 is not registered: no support for 5
     assert supported(points, edges) == [0, 1, 3]  # 3: seen by many points, no edge needed
     assert supported({}, edges) == []
+
+
+def test_opencv_sift_is_stored_as_colmap_stores_its_own(tmp_path):
+    """A bright disc centred on pixel (200, 120) of a 401 x 241 photo, read at half size: its
+    keypoint lands on the disc's centre in COLMAP's convention (pixel centres at +0.5) and in
+    the photo's own pixels; descriptors are L1-root normalised bytes (unit L2 norm / 512)."""
+    from relpose_cli.inference.colmap_engine import _sift
+
+    yy, xx = np.mgrid[0:241, 0:401]
+    img = np.where((xx - 200) ** 2 + (yy - 120) ** 2 <= 12**2, 230, 20).astype(np.uint8)
+    Image.fromarray(img).save(tmp_path / "disc.png")
+    kp, desc = _sift(tmp_path / "disc.png", None, 200, 100)
+    assert kp.shape[1] == 6 and desc.shape == (len(kp), 128) and desc.dtype == np.uint8
+    nearest = kp[np.argmin(np.hypot(kp[:, 0] - 200.5, kp[:, 1] - 120.5))]
+    assert np.hypot(nearest[0] - 200.5, nearest[1] - 120.5) < 1.0
+    norms = np.linalg.norm(desc.astype(np.float64) / 512, axis=1)
+    assert np.allclose(norms, 1.0, atol=0.02)
+    Image.fromarray(np.zeros((241, 401), np.uint8)).save(tmp_path / "none.png")
+    assert len(_sift(tmp_path / "disc.png", tmp_path / "none.png", 200, 100)[0]) == 0
 
 
 def test_sift_upsamples_only_small_photos():
@@ -309,8 +334,11 @@ def test_given_masks_become_the_colmap_mask_files(tmp_path):
     assert not _write_masks(masks, names, sizes, None, [None] * 4)
 
 
-def test_reconstruct_hands_colmap_the_masks(monkeypatch, tmp_path):
+@pytest.mark.parametrize("extractor", ["opencv", "colmap"])
+def test_reconstruct_hands_the_extractor_the_masks(monkeypatch, tmp_path, extractor):
     pycolmap = pytest.importorskip("pycolmap")
+    from relpose_cli.inference import colmap_engine
+
     seen = {}
 
     def capture(db, images, image_names, reader_options, **kwargs):
@@ -318,7 +346,13 @@ def test_reconstruct_hands_colmap_the_masks(monkeypatch, tmp_path):
         seen.update({n: np.asarray(Image.open(folder / f"{n}.png")) > 0 for n in image_names})
         raise RuntimeError("stop here")
 
+    def capture_one(path, mask_path, read_size, n_features):
+        seen[path.name] = np.asarray(Image.open(mask_path)) > 0
+        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+
+    monkeypatch.setattr(colmap_engine, "EXTRACTOR", extractor)
     monkeypatch.setattr(pycolmap, "extract_features", capture)
+    monkeypatch.setattr(colmap_engine, "_sift", capture_one)
     paths = _blank_photos(tmp_path, 2, 50)
     obj = np.zeros((50, 50), bool)
     obj[20:30, 20:30] = True
@@ -339,10 +373,10 @@ def test_photo_set_keeps_its_mask_files(tmp_path):
         Image.fromarray(m).save(d / "masks" / f"{k}.png")
     ps = load_photo_set(d)
     assert ps.mask_paths == [d / "masks" / "0.png", d / "masks" / "1.png"]
-    assert keypoint_region(ps, load_crops(ps, 32))[1] == ps.mask_paths  # flat: a still background
+    assert keypoint_region(ps)[1] == ps.mask_paths  # flat: a still background
     (d / "bboxes.json").write_text("[[0, 0, 10, 10], [0, 0, 10, 10]]")  # boxes win over masks
     ps = load_photo_set(d)
-    assert ps.mask_paths == [] and keypoint_region(ps, load_crops(ps, 32))[1] is None
+    assert ps.mask_paths == [] and keypoint_region(ps)[1] is None
 
 
 @pytest.fixture(scope="module")

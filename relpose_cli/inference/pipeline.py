@@ -256,7 +256,8 @@ def colmap_hybrid_rotations(
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
              "colmap_registered": len(registered),
              "colmap_unsupported": len(recon.unsupported),  # registered, too little support
-             "colmap_contradicted": contradicted}  # the learned model's veto (learned_check)
+             "colmap_contradicted": contradicted,  # the learned model's veto (learned_check)
+             "colmap_verified_edges": recon.verified_edges}
     for k in contradicted:
         del registered[k]
     if contradicted:
@@ -310,5 +311,6 @@ def colmap_only_rotations(recon, n: int) -> SolveResult:
                        "the identity rotation (confidence 0)", len(registered), n, dropped)
     settings = {"method": "colmap", "geometry": "only", "colmap_mapper": recon.mapper,
                 "colmap_registered": len(registered),
-                "colmap_unsupported": len(recon.unsupported)}
+                "colmap_unsupported": len(recon.unsupported),
+                "colmap_verified_edges": recon.verified_edges}
     return SolveResult(R, confidence, [], None, settings)
