@@ -73,6 +73,11 @@ MIN_KEPT = 0.25  # a shrunk mask keeping less of the object than this: the mask 
 # such edges alone, with 35-66 points each and tens of degrees wrong, while small baselines are
 # labelled so too and pin their cameras with hundreds of points (RESULTS.md).
 MIN_POINTS = 8
+# The global mapper registers nothing on some view graphs that the incremental one grows from a
+# pair (a 1000-px render with 18 verified edges: 0 against 11 cameras): below RETRY_BELOW
+# supported cameras (the hybrid's pipeline.MIN_REGISTERED) it is retried with the incremental
+# mapper, and the larger result kept (RESULTS.md, "incremental retry").
+RETRY_BELOW = 3
 WELL_SEEN = 100
 MIN_EDGE_INLIERS = 30
 
@@ -105,6 +110,25 @@ def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
     opts.random_seed = seed
     opts.num_threads = 1
     return pycolmap.incremental_mapping(database, images, out, options=opts)
+
+
+def _largest(maps: dict, index: dict[str, int], edges: Sequence[tuple[int, int, int]],
+             mapper: str) -> Reconstruction:
+    """The mapper's largest reconstruction as a `Reconstruction`: the cameras `supported`
+    keeps, the others registered listed as unsupported, the shared camera's focal."""
+    best = Reconstruction(mapper=mapper)
+    for rec in maps.values():
+        posed = {index[im.name]: im for im in rec.images.values()
+                 if im.has_pose and im.name in index}
+        if len(posed) > len(best.rotations) + len(best.unsupported):
+            keep = supported({k: im.num_points3D for k, im in posed.items()}, edges)
+            focals = [float(c.params[0]) for c in rec.cameras.values()]
+            best = Reconstruction(
+                {k: np.asarray(posed[k].cam_from_world().rotation.matrix(), np.float64)
+                 for k in keep},
+                focals[0] if len(focals) == 1 else None, mapper,
+                unsupported=sorted(set(posed) - set(keep)))
+    return best
 
 
 def supported(points: dict[int, int], edges: Sequence[tuple[int, int, int]]) -> list[int]:
@@ -370,26 +394,22 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
                 calibrated = calibrate_focal(pycolmap, db, seed=seed)
             edges = _general_edges(pycolmap, db, {n: k for k, n in enumerate(names)})
             verified = count_verified_edges(pycolmap, db)
-            maps = run_mapper(pycolmap, db, images, out, mapper, seed)
+            index = {n: k for k, n in enumerate(names)}
+            best = _largest(run_mapper(pycolmap, db, images, out, mapper, seed), index, edges,
+                            mapper)
+            if mapper == "global" and len(best.rotations) < RETRY_BELOW and verified >= 2:
+                retry = tmp_path / "sparse_incremental"
+                retry.mkdir()
+                grown = _largest(run_mapper(pycolmap, db, images, retry, "incremental", seed),
+                                 index, edges, "incremental")
+                if len(grown.rotations) > len(best.rotations):
+                    best = grown
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
             logger.warning("COLMAP reconstruction failed (%s): learned energies only", e)
             return Reconstruction(mapper=mapper)
-    index = {n: k for k, n in enumerate(names)}
-    best = Reconstruction(mapper=mapper)
-    for rec in maps.values():
-        posed = {index[im.name]: im for im in rec.images.values()
-                 if im.has_pose and im.name in index}
-        if len(posed) > len(best.rotations) + len(best.unsupported):
-            keep = supported({k: im.num_points3D for k, im in posed.items()}, edges)
-            focals = [float(c.params[0]) for c in rec.cameras.values()]
-            best = Reconstruction(
-                {k: np.asarray(posed[k].cam_from_world().rotation.matrix(), np.float64)
-                 for k in keep},
-                focals[0] if len(focals) == 1 else None, mapper,
-                unsupported=sorted(set(posed) - set(keep)))
     best.calibrated_focal, best.verified_edges = calibrated, verified
     logger.info("COLMAP (%s mapper) registered %d of %d images, %d of them with too little "
-                "support (focal %s, view graph %s)", mapper,
+                "support (focal %s, view graph %s)", best.mapper,
                 len(best.rotations) + len(best.unsupported), len(paths), len(best.unsupported),
                 best.focal, calibrated)
     return best
