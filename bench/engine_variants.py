@@ -1,4 +1,4 @@
-"""Bench: variants of the geometric engine side by side (SIFT extractor, incremental retry).
+"""Bench: variants of the geometric engine side by side (which SIFT extractor).
 
 For each N and draw of posed photo sets, `colmap_engine.reconstruct` runs as `relpose solve`
 runs it (features where `folder.keypoint_region` says, no --focal) once per variant (VARIANTS:
@@ -11,7 +11,10 @@ placing the rest); then the sums per set and N.
     python bench/engine_variants.py ../shared/photos/posed/gold_cape --ns 3,5,10,20 --draws 3 \
         --variants "colmap SIFT,opencv SIFT"
     python bench/engine_variants.py ../shared/photos/co3d_subset/*/* --reference colmap \
-        --ns 3,5,10 --variants "no retry,incremental retry"
+        --ns 3,5,10 --variants "colmap SIFT,opencv SIFT"
+
+Commit 074d268 also had an incremental-mapper retry ("no retry", "incremental retry": RESULTS.md,
+"Hybrid v2, eighth stage").
 """
 
 from __future__ import annotations
@@ -42,8 +45,6 @@ from relpose_cli.model.weights import load_model  # noqa: E402
 VARIANTS = {  # name -> colmap_engine settings (the others stay as they are)
     "colmap SIFT": {"EXTRACTOR": "colmap"},
     "opencv SIFT": {"EXTRACTOR": "opencv"},
-    "no retry": {"RETRY_BELOW": 0},
-    "incremental retry": {"RETRY_BELOW": 3},
 }
 
 

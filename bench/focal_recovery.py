@@ -5,9 +5,10 @@ cameras_gt.json (posed/gold_cape; renders of `bench/make_turntable.py --lens one
 reconstruction runs as `relpose solve` runs it (`colmap_engine.reconstruct`, features where
 `folder.keypoint_region` says, no --focal), and the written focal is chosen as the command
 chooses it (`solve_cmd._final_focal`): the mapper's refined focal when it registered at least
-MIN_REGISTERED images, else the view graph's self-calibration, else the 60° default. Printed
-per cell: verified view-graph edges (`focal_calibration.count_verified_edges`), registered
-images, each candidate focal, the written one, its source and its error against the truth; then
+MIN_REGISTERED images, else the view graph's self-calibration, else the calibration's check
+mapper's bundle adjustment, else the 60° default. Printed per cell: verified view-graph edges
+(`focal_calibration.count_verified_edges`), registered images, each candidate focal, the written
+one, its source and its error against the truth; then
 how many cells with at least 3 verified edges are within 5 % (issue 18's criterion).
 
     python bench/focal_recovery.py ../shared/photos/posed/gold_cape /tmp/tt_one/obj0 \
@@ -49,10 +50,11 @@ def run_cell(ps) -> dict:
     recon = reconstruct(ps.paths, ps.sizes, boxes, ps.orientations, masks=masks)
     written, _ = _final_focal(ps, recon, None, "default")
     f = None if written is None else float(written[0])
-    source = ("default" if f is None else "mapper" if f == recon.focal else "view graph")
+    source = ("default" if f is None else "mapper" if f == recon.focal
+              else "view graph" if f == recon.calibrated_focal else "check BA")
     return {"edges": recon.verified_edges, "registered": len(recon.rotations),
-            "mapper": recon.focal, "view graph": recon.calibrated_focal, "written": f,
-            "source": source}
+            "mapper": recon.focal, "view graph": recon.calibrated_focal,
+            "check BA": recon.bundle_adjusted_focal, "written": f, "source": source}
 
 
 def _px(f: float | None) -> str:
@@ -64,9 +66,9 @@ def main() -> None:
     cell_arguments(ap, "3,5,10,20", 3, reference=False)
     ap.add_argument("--jsonl", type=Path, help="also append one JSON row per cell here")
     args = ap.parse_args()
-    print("| set | N | draw | verified edges | registered | mapper | view graph | written "
-          "(source) | true | error |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| set | N | draw | verified edges | registered | mapper | view graph | check BA | "
+          "written (source) | true | error |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     judged, within, failures = 0, 0, []
     for label_set, n, label, ps in linked_cells(args.folders, args.ns, args.draws):
         truth = true_focal(ps)
@@ -77,7 +79,8 @@ def main() -> None:
         f = row["written"] if row["written"] is not None else _default_focal(ps)
         err = f / truth - 1
         print(f"| {label_set} | {n} | {label} | {row['edges']} | {row['registered']} | "
-              f"{_px(row['mapper'])} | {_px(row['view graph'])} | {f:,.0f} ({row['source']}) "
+              f"{_px(row['mapper'])} | {_px(row['view graph'])} | {_px(row['check BA'])} | "
+              f"{f:,.0f} ({row['source']}) "
               f"| {truth:,.0f} | {100 * err:+.1f} % |", flush=True)
         if row["edges"] >= MIN_EDGES:
             judged += 1

@@ -123,31 +123,8 @@ def test_reconstruction_of_rendered_views_matches_the_truth(turntable, extractor
     assert len(rec.rotations) >= 5
     errors = _relative_errors(rec.rotations, truth)
     assert max(errors) < tolerance
-    assert rec.verified_edges >= 1 and rec.mapper == "global"  # no incremental retry needed
+    assert rec.verified_edges >= 1
     assert rec.focal == pytest.approx(420, rel=0.1)  # one shared camera, focal refined
-
-
-def test_incremental_mapper_retries_where_the_global_one_registers_too_few(turntable,
-                                                                           monkeypatch):
-    from relpose_cli.inference import colmap_engine
-
-    paths, truth = turntable
-    real = colmap_engine.run_mapper
-    called = []
-
-    def global_fails(pycolmap, database, images, out, mapper, seed):
-        called.append(mapper)
-        return {} if mapper == "global" else real(pycolmap, database, images, out, mapper, seed)
-
-    monkeypatch.setattr(colmap_engine, "run_mapper", global_fails)
-    rec = reconstruct(paths, [(384, 384)] * len(paths))
-    assert called == ["global", "incremental"]
-    assert rec.mapper == "incremental" and len(rec.rotations) >= 5
-    assert max(_relative_errors(rec.rotations, truth)) < 2.0
-    called.clear()
-    monkeypatch.setattr(colmap_engine, "RETRY_BELOW", 0)
-    assert reconstruct(paths, [(384, 384)] * len(paths)).rotations == {}
-    assert called == ["global"]
 
 
 def test_shortlisted_pairs_reconstruct_the_same_cameras(turntable, monkeypatch):

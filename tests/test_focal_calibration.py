@@ -119,3 +119,18 @@ def test_cameras_aimed_at_one_point_give_none(tmp_path):
     _write_view_graph(db, [(a, b) for a in range(5) for b in range(a + 1, 5)], aim_jitter=0.0)
     assert calibrate_focal(pycolmap, db) is None
     assert _focal_in(db) == pytest.approx(1.4 * TRUE_FOCAL)
+
+
+def test_a_contradicting_check_mapper_keeps_its_own_focal(tmp_path, monkeypatch):
+    """The starts agree but the check mapper's bundle adjustment does not: no calibrated
+    focal, and the mapper's own is returned beside it for the caller to weigh."""
+    from relpose_cli.inference import focal_calibration
+
+    db = tmp_path / "database.db"
+    _write_view_graph(db, [(a, b) for a in range(5) for b in range(a + 1, 5)])
+    monkeypatch.setattr(focal_calibration, "_mapper_focal", lambda *a, **k: 2 * TRUE_FOCAL)
+    result = focal_calibration.calibrate(pycolmap, db)
+    assert result.focal is None and result.bundle_adjusted == 2 * TRUE_FOCAL
+    assert _focal_in(db) == pytest.approx(1.4 * TRUE_FOCAL)  # left alone
+    monkeypatch.setattr(focal_calibration, "_mapper_focal", lambda *a, **k: None)
+    assert focal_calibration.calibrate(pycolmap, db) == focal_calibration.Calibration()

@@ -220,6 +220,25 @@ def test_solve_without_registration_keeps_the_default_focal(tmp_path, weights, m
     assert "default 60° field of view" in res.output
 
 
+def test_written_focal_falls_back_to_the_check_mappers_bundle_adjustment(tmp_path):
+    """Fewer than MIN_REGISTERED cameras and no calibrated focal: the calibration's check
+    mapper's focal is written when it is plausible, else the default field of view."""
+    from relpose_cli.cli.solve_cmd import _final_focal
+    from relpose_cli.data.folder import load_photo_set
+
+    ps = load_photo_set(_folder(tmp_path / "set", 3))
+    longest = max(max(s) for s in ps.sizes)
+    few = {0: np.eye(3)}
+    f, source = _final_focal(ps, Reconstruction(few, 9.0, bundle_adjusted_focal=1.3 * longest),
+                             None, "default")
+    assert source == "colmap" and np.allclose(f, 1.3 * longest)
+    both = Reconstruction(few, None, calibrated_focal=1.1 * longest,
+                          bundle_adjusted_focal=1.3 * longest)
+    assert np.allclose(_final_focal(ps, both, None, "default")[0], 1.1 * longest)
+    absurd = Reconstruction(few, None, bundle_adjusted_focal=30 * longest)
+    assert _final_focal(ps, absurd, None, "default") == (None, "default")
+
+
 def test_known_focal_from_option_exif_or_nothing(tmp_path):
     from relpose_cli.cli.solve_cmd import known_focal
     from relpose_cli.data.folder import load_photo_set

@@ -108,9 +108,10 @@ class _Beside:
 
 def _final_focal(photo_set, recon, prior: np.ndarray | None, source: str
                  ) -> tuple[np.ndarray | None, str]:
-    """The focal to write: a known one (--focal, EXIF), else COLMAP's shared focal (refined by
-    the mapper when it registered enough images, else the view graph's self-calibration) when
-    it is plausible, else None (the default field of view)."""
+    """The focal to write: a known one (--focal, EXIF), else COLMAP's shared focal when it is
+    plausible (refined by the mapper when it registered enough images, else the view graph's
+    self-calibration, else the bundle adjustment of the calibration's check mapper, which
+    builds a model where the main mapper may not), else None (the default field of view)."""
     from relpose_cli.inference.pipeline import MIN_REGISTERED
 
     if prior is not None or recon is None:
@@ -122,8 +123,9 @@ def _final_focal(photo_set, recon, prior: np.ndarray | None, source: str
 
     if len(recon.rotations) >= MIN_REGISTERED and plausible(recon.focal):
         return np.full(len(photo_set), float(recon.focal)), "colmap"
-    if plausible(recon.calibrated_focal):
-        return np.full(len(photo_set), float(recon.calibrated_focal)), "colmap"
+    for f in (recon.calibrated_focal, recon.bundle_adjusted_focal):
+        if plausible(f):
+            return np.full(len(photo_set), float(f)), "colmap"
     return None, "default"
 
 

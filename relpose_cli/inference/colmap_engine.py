@@ -73,11 +73,6 @@ MIN_KEPT = 0.25  # a shrunk mask keeping less of the object than this: the mask 
 # such edges alone, with 35-66 points each and tens of degrees wrong, while small baselines are
 # labelled so too and pin their cameras with hundreds of points (RESULTS.md).
 MIN_POINTS = 8
-# The global mapper registers nothing on some view graphs that the incremental one grows from a
-# pair (a 1000-px render with 18 verified edges: 0 against 11 cameras): below RETRY_BELOW
-# supported cameras (the hybrid's pipeline.MIN_REGISTERED) it is retried with the incremental
-# mapper, and the larger result kept (RESULTS.md, "incremental retry").
-RETRY_BELOW = 3
 WELL_SEEN = 100
 MIN_EDGE_INLIERS = 30
 
@@ -92,6 +87,8 @@ class Reconstruction:
     focal: float | None = None
     mapper: str = "global"
     calibrated_focal: float | None = None  # the view graph's self-calibration, before mapping
+    # the focal the calibration's check mapper refined on its own (`Calibration.bundle_adjusted`)
+    bundle_adjusted_focal: float | None = None
     unsupported: list[int] = field(default_factory=list)  # registered, dropped by `supported`
     verified_edges: int = 0  # view-graph edges (`focal_calibration.count_verified_edges`)
 
@@ -332,7 +329,7 @@ def reconstruct(
 def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed: int,
                  masks=None, mask_margin: float = MASK_MARGIN,
                  focal: float | None = None) -> Reconstruction:
-    from relpose_cli.inference.focal_calibration import calibrate_focal, count_verified_edges
+    from relpose_cli.inference.focal_calibration import Calibration, calibrate, count_verified_edges
     from relpose_cli.inference.pair_shortlist import choose_pairs
 
     pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
@@ -363,7 +360,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             w, h = sizes[0]
             reader.camera_params = f"{focal},{w / 2},{h / 2},0"
         db = tmp_path / "database.db"
-        calibrated = None
+        calibration = Calibration()
         try:
             mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
             # images get their database ids here, in `names` order: the extractor's threads
@@ -391,25 +388,19 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
                     db, pairing_options=pycolmap.ImportedPairingOptions(match_list_path=listed),
                     verification_options=verification, device=pycolmap.Device.cpu)
             if focal is None and shared:
-                calibrated = calibrate_focal(pycolmap, db, seed=seed)
+                calibration = calibrate(pycolmap, db, seed=seed)
             edges = _general_edges(pycolmap, db, {n: k for k, n in enumerate(names)})
             verified = count_verified_edges(pycolmap, db)
             index = {n: k for k, n in enumerate(names)}
             best = _largest(run_mapper(pycolmap, db, images, out, mapper, seed), index, edges,
                             mapper)
-            if mapper == "global" and len(best.rotations) < RETRY_BELOW and verified >= 2:
-                retry = tmp_path / "sparse_incremental"
-                retry.mkdir()
-                grown = _largest(run_mapper(pycolmap, db, images, retry, "incremental", seed),
-                                 index, edges, "incremental")
-                if len(grown.rotations) > len(best.rotations):
-                    best = grown
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
             logger.warning("COLMAP reconstruction failed (%s): learned energies only", e)
             return Reconstruction(mapper=mapper)
-    best.calibrated_focal, best.verified_edges = calibrated, verified
+    best.calibrated_focal, best.verified_edges = calibration.focal, verified
+    best.bundle_adjusted_focal = calibration.bundle_adjusted
     logger.info("COLMAP (%s mapper) registered %d of %d images, %d of them with too little "
                 "support (focal %s, view graph %s)", best.mapper,
                 len(best.rotations) + len(best.unsupported), len(paths), len(best.unsupported),
-                best.focal, calibrated)
+                best.focal, calibration.focal)
     return best

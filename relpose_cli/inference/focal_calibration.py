@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import shutil
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
@@ -139,7 +140,22 @@ def _mapper_focal(pycolmap: ModuleType, database_path: Path, work: Path,
     return float(next(iter(rec.cameras.values())).mean_focal_length())
 
 
-def calibrate_focal(
+@dataclass
+class Calibration:
+    """focal: the accepted self-calibrated focal (pixels) or None; bundle_adjusted: the focal the
+    check's incremental mapper refined on its own (None when the check did not run or built no
+    model of three or more images), kept whether it agreed or not."""
+
+    focal: float | None = None
+    bundle_adjusted: float | None = None
+
+
+def calibrate_focal(pycolmap: ModuleType, database_path: Path | str, **options) -> float | None:
+    """`calibrate(...).focal`: the self-calibrated shared focal (pixels) or None."""
+    return calibrate(pycolmap, database_path, **options).focal
+
+
+def calibrate(
     pycolmap: ModuleType,
     database_path: Path | str,
     *,
@@ -148,17 +164,18 @@ def calibrate_focal(
     write_back: bool = True,
     check_with_mapper: bool = True,
     seed: int = 0,
-) -> float | None:
-    """Self-calibrated shared focal (pixels) of a matched database (after `match_exhaustive`,
-    before mapping), or None: fewer than `min_edges` verified edges, not one shared camera, the
-    starts disagree, the mapper check contradicts it, the field of view falls outside
-    `fov_range_deg`, or pycolmap fails. With `write_back`, the database afterwards holds the
-    calibrated camera and CALIBRATED pairs whose poses were re-estimated at that focal, so the
-    mapper starts from it; on None the database is left untouched."""
+) -> Calibration:
+    """The self-calibrated shared focal (`Calibration.focal`, pixels) of a matched database
+    (after `match_exhaustive`, before mapping); None with fewer than `min_edges` verified
+    edges, not one shared camera, starts that disagree, a mapper check that contradicts it,
+    a field of view outside `fov_range_deg`, or a pycolmap failure. With `write_back`, the
+    database afterwards holds the calibrated camera and CALIBRATED pairs whose poses were
+    re-estimated at that focal, so the mapper starts from it; on None the database is left
+    untouched. The check mapper's own focal comes back too (`Calibration.bundle_adjusted`)."""
     database_path = Path(database_path)
     if not hasattr(pycolmap, "calibrate_view_graph"):
         logger.warning("this pycolmap has no calibrate_view_graph: focal not calibrated")
-        return None
+        return Calibration()
     log = getattr(pycolmap, "logging", None)
     level = getattr(log, "minloglevel", None)
     try:
@@ -168,7 +185,7 @@ def calibrate_focal(
                           check_with_mapper, seed)
     except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
         logger.warning("focal self-calibration failed (%s)", e)
-        return None
+        return Calibration()
     finally:
         if level is not None:
             log.minloglevel = level
@@ -176,15 +193,15 @@ def calibrate_focal(
 
 def _calibrate(pycolmap: ModuleType, database_path: Path, min_edges: int,
                fov_range_deg: tuple[float, float], write_back: bool, check_with_mapper: bool,
-               seed: int) -> float | None:
+               seed: int) -> Calibration:
     camera = _shared_camera(pycolmap, database_path)
     if camera is None:
         logger.info("focal calibration: the database has no single shared camera")
-        return None
+        return Calibration()
     edges = count_verified_edges(pycolmap, database_path)
     if edges < min_edges:
         logger.info("focal calibration: %d verified edges (< %d)", edges, min_edges)
-        return None
+        return Calibration()
     size = max(camera.width, camera.height)
     f_lo, f_hi = (_focal_for_fov(size, fov) for fov in sorted(fov_range_deg, reverse=True))
     with tempfile.TemporaryDirectory(prefix="relpose-focal-") as tmp:
@@ -201,18 +218,19 @@ def _calibrate(pycolmap: ModuleType, database_path: Path, min_edges: int,
         logger.info("focal calibration: %d edges, starts -> %s px, consensus %s", edges,
                     [round(f) for f in found], None if focal is None else round(focal))
         if focal is None:
-            return None
+            return Calibration()
+        mapped = None
         if check_with_mapper:
             mapped = _mapper_focal(pycolmap, database_path, work, seed)
             if mapped is None or abs(mapped - focal) > MAPPER_AGREE * focal:
                 logger.info("focal calibration: the mapper's bundle adjustment gives %s px, "
                             "not %.0f px: rejected", mapped and round(mapped), focal)
-                return None
+                return Calibration(None, mapped)
         if write_back:
             final = work / "final.db"
             f = _calibrate_copy(pycolmap, database_path, final, focal, seed, write=True)
             if f is None or abs(f - focal) > AGREE * focal:
-                return None
+                return Calibration(None, mapped)
             shutil.copyfile(final, database_path)
             focal = f
-    return focal
+    return Calibration(focal, mapped)
