@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from relpose_cli.data.folder import load_crops, load_photo_set
+from relpose_cli.data.folder import crop_boxes, load_crops, load_photo_set
 from relpose_cli.errors import RelposeError
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "photos"
@@ -88,6 +88,8 @@ def test_exif_rotated_photo_with_stored_frame_mask_and_box(tmp_path):
     assert ps.boxes[1] == (25.0, 10.0, 35.0, 30.0)  # rotated with the photo
     (d / "bboxes.json").write_text(json.dumps([[10, 5, 30, 15], [10, 5, 30, 15]]))
     assert load_photo_set(d).boxes == ps.boxes
+    # the crops' square boxes, computed without reading the photos, are those the crops use
+    assert crop_boxes(ps) == [c.box for c in load_crops(ps, 16)]
 
 
 def test_ground_truth(tmp_path):

@@ -50,8 +50,8 @@ FIRST_OCTAVE: int | None = None  # None: by the photos' size, as above; a bench 
 # 0.04 kept a tenth of COLMAP's keypoints on a weakly textured render, 0.012 about as many. It
 # halved the reconstruction's time but registered fewer images than COLMAP's SIFT in several
 # cells (gold_cape N = 20: 35 against 37 images over 4 draws, hybrid Acc@30 32.9 against 36.2 %;
-# a CO3D backpack triple lost; bench/sift_extractor.py, RESULTS.md "OpenCV SIFT"), so pycolmap's
-# SIFT stays the engine's and OpenCV's is kept for that bench.
+# a CO3D backpack triple lost; bench/engine_variants.py, RESULTS.md "Hybrid v2, eighth stage"),
+# so pycolmap's SIFT stays the engine's and OpenCV's is kept for that bench.
 EXTRACTOR = "colmap"
 OPENCV_CONTRAST = 0.012
 # RANSAC trials of the two-view verification (COLMAP's cap is 10,000). With one shared camera
