@@ -107,7 +107,7 @@ def test_bad_options_fail_cleanly(tmp_path, weights, extra, message):
     assert not out.exists()
 
 
-def test_bad_inputs_fail_cleanly(tmp_path, weights):
+def test_bad_inputs_fail_cleanly(tmp_path, weights, monkeypatch):
     out = tmp_path / "cams.json"
     res = runner.invoke(app, ["solve", str(tmp_path / "nope"), "--out", str(out)])
     assert res.exit_code == 2 and "not found" in res.output
@@ -121,3 +121,12 @@ def test_bad_inputs_fail_cleanly(tmp_path, weights):
     assert res.exit_code == 2 and "checkpoint" in res.output
     assert not out.exists()
     assert list(tmp_path.glob(".*.tmp")) == []
+
+    from relpose_cli.cli import solve_cmd
+
+    started = []
+    monkeypatch.setattr(solve_cmd, "_reconstruction", lambda *a: started.append(a))
+    res = runner.invoke(app, ["solve", str(root), "--out", str(out), "--weights",
+                              str(tmp_path / "missing.pt")])
+    assert res.exit_code == 2 and "checkpoint not found" in res.output
+    assert started == []  # caught before the reconstruction starts

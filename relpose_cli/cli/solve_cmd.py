@@ -256,6 +256,8 @@ def command(
     _check_parent(colmap, "COLMAP folder")
     if colmap is not None and colmap.exists() and not colmap.is_dir():
         raise RelposeError(f"--colmap {colmap} exists and is not a folder")
+    if weights is not None and geometry != "only" and not weights.is_file():
+        raise RelposeError(f"checkpoint not found: {weights}")  # before the geometry starts
     old = read_cameras(register) if register is not None else None
     photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks, box=box)
     prior, focal_source = known_focal(photo_set, focal)
