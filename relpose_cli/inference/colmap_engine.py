@@ -90,7 +90,7 @@ class Reconstruction:
     # the focal the calibration's check mapper refined on its own (`Calibration.bundle_adjusted`)
     bundle_adjusted_focal: float | None = None
     unsupported: list[int] = field(default_factory=list)  # registered, dropped by `supported`
-    verified_edges: int = 0  # view-graph edges (`focal_calibration.count_verified_edges`)
+    verified_edges: int = 0  # general two-view edges with >= focal_calibration.MIN_INLIERS
 
 
 def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
@@ -329,7 +329,7 @@ def reconstruct(
 def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed: int,
                  masks=None, mask_margin: float = MASK_MARGIN,
                  focal: float | None = None) -> Reconstruction:
-    from relpose_cli.inference.focal_calibration import Calibration, calibrate, count_verified_edges
+    from relpose_cli.inference.focal_calibration import MIN_INLIERS, Calibration, calibrate
     from relpose_cli.inference.pair_shortlist import choose_pairs
 
     pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
@@ -389,9 +389,10 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
                     verification_options=verification, device=pycolmap.Device.cpu)
             if focal is None and shared:
                 calibration = calibrate(pycolmap, db, seed=seed)
-            edges = _general_edges(pycolmap, db, {n: k for k, n in enumerate(names)})
-            verified = count_verified_edges(pycolmap, db)
             index = {n: k for k, n in enumerate(names)}
+            edges = _general_edges(pycolmap, db, index)
+            # the same count as focal_calibration.count_verified_edges, from the edges in hand
+            verified = sum(inliers >= MIN_INLIERS for _, _, inliers in edges)
             best = _largest(run_mapper(pycolmap, db, images, out, mapper, seed), index, edges,
                             mapper)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
