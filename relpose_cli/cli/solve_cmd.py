@@ -106,6 +106,19 @@ class _Beside:
         return self._done["value"]
 
 
+def _dense_votes(crops, images, prior: np.ndarray | None):
+    """The dense-vote term of the crops, their intrinsics from the focal known so far (the
+    default field of view without one)."""
+    from relpose_cli.geometry.cameras import default_focal
+    from relpose_cli.inference.pipeline import dense_votes_for
+    from relpose_cli.model.dense_votes import crop_intrinsics
+
+    K = [crop_intrinsics(prior[k] if prior is not None else default_focal(c.width, c.height),
+                         c.box, c.width, c.height, images.shape[-1])
+         for k, c in enumerate(crops)]
+    return dense_votes_for(images, np.stack(K))
+
+
 def _final_focal(photo_set, recon, prior: np.ndarray | None, source: str
                  ) -> tuple[np.ndarray | None, str]:
     """The focal to write: a known one (--focal, EXIF), else COLMAP's shared focal when it is
@@ -233,6 +246,10 @@ def command(
                      "off = learned only; only = the reconstruction alone (no model; images it "
                      "leaves out keep the identity)."),
     ] = "auto",
+    votes: Annotated[
+        bool, typer.Option("--votes/--no-votes", help="Add the dense-vote energy (experimental): "
+                           "descriptor matches between the crops, scored by two-view geometry.")
+    ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
     """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""
@@ -284,13 +301,15 @@ def command(
         images = to_tensor([c.image for c in crops])
         widths = [c.width for c in crops]
         heights = [c.height for c in crops]
+        dense = _dense_votes(crops, images, prior) if votes and model is not None else None
         solve_opts = {"method": method, "seed": seed, "iterations": iterations,
-                      "samples": samples, "faithful": faithful, "level": grid_level}
+                      "samples": samples, "faithful": faithful, "level": grid_level,
+                      "votes": dense}
         if coarse_level is not None:
             solve_opts["coarse_level"] = None if coarse_level == grid_level else coarse_level
         if colmap_job is not None and geometry == "auto":
             scorer = build_scorer(model, images, faithful, grid_level,
-                                  solve_opts.get("coarse_level", -1), progress=bar)
+                                  solve_opts.get("coarse_level", -1), progress=bar, votes=dense)
             recon = colmap_job.result()
             res = colmap_hybrid_rotations(model, images, recon, progress=bar, scorer=scorer,
                                           **solve_opts)
@@ -309,11 +328,12 @@ def command(
             fixed = {index[n]: torch.as_tensor(old.R[k]) for k, n in enumerate(old.names)}
             res = register_rotations(
                 model, images, fixed, seed=seed,
-                samples=2000 if samples is None else samples, progress=bar,
+                samples=2000 if samples is None else samples, progress=bar, votes=dense,
             )
             res.settings["geometry"] = "off"  # registration uses the learned energies only
     focal_px, focal_source = _final_focal(photo_set, recon, prior, focal_source)
     res.settings["focal_source"] = focal_source
+    res.settings["dense_votes"] = dense is not None
     meta = {"model": model_id(model) if model is not None else None, "solver": res.settings}
     cams = Cameras.object_facing(
         photo_set.names, res.rotations, widths, heights, distance=distance, focal=focal_px,

@@ -16,6 +16,7 @@ reconstruction alone.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -47,6 +48,7 @@ from relpose_cli.inference.solvers.base import (
     regauge,
 )
 from relpose_cli.log import logger
+from relpose_cli.model.dense_votes import DenseVotes, build_votes, describe, load_heads
 
 FAST_TABLE = {"level": 3, "coarse_level": 1, "top_cells": 32}
 FAITHFUL_TABLE = {"level": 3, "coarse_level": None, "top_cells": 0}
@@ -83,10 +85,12 @@ def build_scorer(
     coarse_level: int | None = -1,
     top_cells: int | None = None,
     progress=None,
+    votes: DenseVotes | None = None,
 ) -> ModelScorer:
     """Features once per image, then the pairwise table; returns the model-backed scorer.
 
     level / coarse_level / top_cells override the table settings (coarse_level None = full grid).
+    votes: the dense-vote term (`dense_votes_for`), added to the model's energies everywhere.
     """
     if images.ndim != 4 or images.shape[0] < 2:
         raise RelposeError(f"need at least 2 images (N, 3, S, S), got shape {tuple(images.shape)}")
@@ -99,8 +103,24 @@ def build_scorer(
         table_cfg["top_cells"] = top_cells
     with torch.no_grad():
         feats = encode_images(model, images, progress=_task(progress, "features"))
-        table = compute_table(model, feats, progress=_task(progress, "pairs"), **table_cfg)
-    return ModelScorer(model, feats, table)
+        table = compute_table(model, feats, progress=_task(progress, "pairs"), votes=votes,
+                              **table_cfg)
+    return ModelScorer(model, feats, table, votes)
+
+
+def dense_votes_for(images: Tensor, intrinsics: np.ndarray) -> DenseVotes:
+    """The dense-vote term of crops (N, 3, S, S) with crop intrinsics (N, 3, 3)."""
+    heads, backbone = dense_models()
+    desc, obj = describe(heads, backbone, images)
+    return build_votes(desc, obj, intrinsics, images.shape[-1])
+
+
+@functools.lru_cache(maxsize=1)
+def dense_models():
+    """The bundled dense heads and the ImageNet backbone their hypercolumns come from."""
+    from relpose_cli.model.backbone import EfficientNetLite0
+
+    return load_heads(), EfficientNetLite0(pretrained=True).eval()
 
 
 def estimate_rotations(
@@ -115,17 +135,18 @@ def estimate_rotations(
     level: int | None = None,
     coarse_level: int | None = -1,
     top_cells: int | None = None,
+    votes: DenseVotes | None = None,
 ) -> SolveResult:
     """Rotations of N images (N, 3, S, S) by `method` (one of METHODS).
 
     iterations: coordinate-ascent steps (faithful, default 200) / max sweeps (fast, default 10) /
     gradient-ascent Adam steps (default 200). samples: uniform candidates per step (faithful
     default 250,000; fast default 0). progress: a Rich Progress (tasks features, pairs,
-    iterations) or None. level / coarse_level / top_cells: see `build_scorer`.
+    iterations) or None. level / coarse_level / top_cells / votes: see `build_scorer`.
     """
     if method not in METHODS:
         raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress)
+    scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress, votes)
     return solve_on(scorer, method, seed, iterations, samples, faithful, progress)
 
 
@@ -190,9 +211,10 @@ def register_rotations(
     seed: int = 0,
     samples: int = 2000,
     progress=None,
+    votes: DenseVotes | None = None,
 ) -> SolveResult:
     """Add cameras for the images not in `fixed` (index -> (3, 3) R_cam_from_world), old kept."""
-    scorer = build_scorer(model, images, progress=progress)
+    scorer = build_scorer(model, images, progress=progress, votes=votes)
     new = [k for k in range(images.shape[0]) if k not in fixed]
     if not new:
         raise RelposeError("no new images to register: every image already has a camera")
@@ -229,10 +251,12 @@ def colmap_hybrid_rotations(
     faithful: bool = False,
     scorer: ModelScorer | None = None,
     check: bool = True,
+    votes: DenseVotes | None = None,
     **table_opts,
 ) -> SolveResult:
     """Hybrid v2 (`relpose solve`'s default): COLMAP's cameras kept, the learned energies place
-    the rest. scorer: the images' `build_scorer` when it is already built (table_opts unused).
+    the rest. scorer: the images' `build_scorer` when it is already built (table_opts and votes
+    unused).
     check: first drop the cameras the learned model contradicts (`learned_check`); they are
     placed like unregistered ones.
 
@@ -248,7 +272,8 @@ def colmap_hybrid_rotations(
         raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     n = images.shape[0]
     if scorer is None:
-        scorer = build_scorer(model, images, faithful, progress=progress, **table_opts)
+        scorer = build_scorer(model, images, faithful, progress=progress, votes=votes,
+                              **table_opts)
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
     contradicted = (learned_check.contradicted_cameras(scorer, registered)

@@ -1,0 +1,218 @@
+"""Dense votes: an energy term from descriptor matches, scored by two-view geometry (issue 17).
+
+A render gives hundreds of matched cells a view pair where the NLL gives one rotation label; this
+term turns such matches into an energy the solvers add to the model's.
+- Per crop: the stride-8 hypercolumn of the ImageNet EfficientNet-Lite0 (`descriptors`), a
+  descriptor head (unit 64-d, InfoNCE on render correspondences) and an objectness head (which of
+  the 20 x 20 cells show the object; background cells would match each other and vote for no
+  motion).
+- Per ordered pair: mutual nearest neighbours among the object cells of both crops.
+- Per candidate R_j_from_i: both cameras face the object's centre at unit distance
+  (t = (0, 0, 1), the crop's own intrinsics), and the object fills a sphere of radius r that the
+  crop frames (`CROP_SCALE`). A cell of i sees a point of its ray between depths 1 - r and 1 + r,
+  whose image in j is a segment. A match is an outlier (uniform over the object's area in j) or
+  lies within `tau` px of that segment, uniformly along it; the term is `weight` x the sum of the
+  matches' log likelihoods. The 1/length factor matters: without it, long segments (big turns)
+  would collect the most matches.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from relpose_cli.data.images import CROP_SCALE
+from relpose_cli.errors import RelposeError
+from relpose_cli.model.descriptors import STRIDE, TAP_CHANNELS, DescriptorHead, hypercolumn
+
+BUNDLED_HEADS = Path(__file__).resolve().parents[1] / "weights" / "dense-lite0-synthetic.pt"
+FORMAT = "relpose.dense_heads/1"
+WEIGHT = 0.1  # nats per unit of log likelihood, chosen on validation joint solves
+TAU = 4.0  # px spread of a match around its segment (160-px crops)
+OUTLIER = 0.5  # prior share of wrong matches
+MAX_ELEMENTS = 1 << 22  # (pair, rotation, match) elements per batch: bounds memory
+
+
+class DenseHeads(nn.Module):
+    """The descriptor head and the objectness head on the same hypercolumn."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.descriptor = DescriptorHead()
+        self.objectness = nn.Sequential(
+            nn.Conv2d(TAP_CHANNELS, 64, 1), nn.GELU(),
+            nn.Conv2d(64, 64, 3, padding=1), nn.GELU(),
+            nn.Conv2d(64, 1, 1),
+        )
+
+
+def object_cells(on_object: np.ndarray, cells: int) -> np.ndarray:
+    """(..., S, S) bool pixel masks -> (..., cells, cells) bool: most of the cell's pixels on."""
+    *lead, h, w = on_object.shape
+    k = h // cells
+    blocks = on_object.reshape(*lead, cells, k, cells, k).mean((-3, -1))
+    return blocks > 0.5
+
+
+def save_heads(heads: DenseHeads, path: Path, meta: dict) -> None:
+    """Write the heads as float16 (atomically: a temporary file, then a rename)."""
+    state = {k: v.half() for k, v in heads.state_dict().items()}
+    tmp = Path(path).with_suffix(".tmp")
+    torch.save({"format": FORMAT, "state_dict": state, "meta": meta}, tmp)
+    tmp.replace(path)
+
+
+def load_heads(path: Path = BUNDLED_HEADS) -> DenseHeads:
+    """The heads of a bundle written by `save_heads` (eval mode)."""
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        if data.get("format") != FORMAT:
+            raise RelposeError(f"{path} is not a dense-heads file (format {data.get('format')!r})")
+        heads = DenseHeads()
+        heads.load_state_dict({k: v.float() for k, v in data["state_dict"].items()})
+    except RelposeError:
+        raise
+    except Exception as e:  # noqa: BLE001  (pickle, zip and key errors all mean "corrupt")
+        raise RelposeError(f"cannot read the dense heads {path}: {e}") from None
+    heads.meta = data.get("meta", {})  # type: ignore[attr-defined]
+    return heads.eval()
+
+
+def crop_intrinsics(focal: float, box, width: int, height: int, size: int) -> np.ndarray:
+    """K (3, 3) of the (size, size) crop of the square `box` (x1, y1, x2, y2) of a photo
+    (width x height, principal point at its centre) with focal `focal` px."""
+    x1, y1, x2, _ = (float(v) for v in box)
+    s = size / (x2 - x1)
+    return np.array([[focal * s, 0.0, (width / 2 - x1) * s],
+                     [0.0, focal * s, (height / 2 - y1) * s],
+                     [0.0, 0.0, 1.0]])
+
+
+def mutual_matches(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """Indices (K,) x2 of mutual nearest neighbours between unit descriptors a (d, n), b (d, m)."""
+    if a.shape[1] == 0 or b.shape[1] == 0:
+        empty = torch.zeros(0, dtype=torch.long)
+        return empty, empty
+    sim = a.T @ b
+    fwd, bwd = sim.argmax(1), sim.argmax(0)
+    keep = bwd[fwd] == torch.arange(len(fwd))
+    return torch.nonzero(keep)[:, 0], fwd[keep]
+
+
+@dataclass
+class DenseVotes:
+    """Matches of every ordered pair, padded: src/dst pixels (N, N, K, 2), valid (N, N, K)."""
+
+    src: Tensor
+    dst: Tensor
+    valid: Tensor
+    K: Tensor  # (N, 3, 3) crop intrinsics
+    size: int
+    weight: float = WEIGHT
+    tau: float = TAU
+    near: Tensor = field(init=False, repr=False)
+    far: Tensor = field(init=False, repr=False)
+
+    @property
+    def n(self) -> int:
+        return self.K.shape[0]
+
+    def terms(self, ii: Tensor, jj: Tensor, R: Tensor, blur: float = 1.0) -> Tensor:
+        """weight x log likelihood (P, Q) of pairs (ii, jj) (P,) under R_j_from_i: (Q, 3, 3)
+        shared by every pair or (P, Q, 3, 3). blur widens the spread to blur x tau."""
+        P, Q = len(ii), R.shape[-3]
+        kmax = self.src.shape[2]
+        out = torch.zeros(P, Q, dtype=torch.float32)
+        if kmax == 0 or P == 0:
+            return out
+        step = max(1, MAX_ELEMENTS // (Q * kmax))
+        for s in range(0, P, step):
+            sel = slice(s, s + step)
+            Rs = R.float() if R.ndim == 3 else R[sel].float()
+            out[sel] = self._loglik(ii[sel], jj[sel], Rs, blur * self.tau)
+        return self.weight * out
+
+    def _loglik(self, ii: Tensor, jj: Tensor, R: Tensor, tau: float) -> Tensor:
+        P, kmax = len(ii), self.src.shape[2]
+        K_j, ok = self.K[jj], self.valid[ii, jj]  # (P, 3, 3), (P, K)
+        ends = []
+        for X in (self.near[ii, jj], self.far[ii, jj]):  # (P, K, 3)
+            if R.ndim == 3:  # one GEMM: (Q·3, 3) @ (3, P·K)
+                Y = (R.reshape(-1, 3) @ X.reshape(-1, 3).T).reshape(-1, 3, P, kmax)
+                Y = Y.permute(2, 0, 1, 3)  # (P, Q, 3, K)
+            else:
+                Y = (R.reshape(P, -1, 3) @ X.transpose(1, 2)).reshape(P, -1, 3, kmax)
+            z = (Y[:, :, 2] + 1).clamp(min=1e-6)  # + t: the centre at unit depth
+            fx, fy = K_j[:, 0, 0, None, None], K_j[:, 1, 1, None, None]
+            cx, cy = K_j[:, 0, 2, None, None], K_j[:, 1, 2, None, None]
+            ends.append((fx * Y[:, :, 0] / z + cx, fy * Y[:, :, 1] / z + cy))  # (P, Q, K) x2
+        (au, av), (bu, bv) = ends
+        qu, qv = self.dst[ii, jj, :, 0][:, None], self.dst[ii, jj, :, 1][:, None]
+        du, dv = bu - au, bv - av
+        length2 = du * du + dv * dv
+        along = (((qu - au) * du + (qv - av) * dv) / length2.clamp(min=1e-9)).clamp(0, 1)
+        eu, ev = qu - au - along * du, qv - av - along * dv
+        root2pi = math.sqrt(2 * math.pi)
+        inlier = torch.exp((eu * eu + ev * ev) * (-0.5 / tau**2)) / (
+            root2pi * tau * (length2.sqrt() + root2pi * tau))
+        area = math.pi * (self.size / (2 * CROP_SCALE)) ** 2
+        ll = torch.log(OUTLIER / area + (1 - OUTLIER) * inlier)
+        return (ll * ok[:, None]).sum(-1)
+
+    def __post_init__(self) -> None:
+        """The two ends of each match's ray inside the object's sphere, in camera i's frame
+        about the object's centre (they do not depend on the rotation)."""
+        n = self.n
+        Kinv = torch.linalg.inv(self.K.double()).float()
+        f = self.K[:, 0, 0]
+        fij = 0.5 * (f[:, None] + f[None, :])  # (N, N)
+        r = torch.sin(torch.atan(self.size / (2 * CROP_SCALE * fij)))[..., None, None]
+        ones = torch.ones_like(self.src[..., :1])
+        ray = torch.cat([self.src, ones], -1) @ Kinv[:, None].transpose(-1, -2).expand(
+            n, n, 3, 3)  # (N, N, K, 3), z = 1
+        t = torch.tensor([0.0, 0.0, 1.0])
+        self.near = (1 - r) * ray - t
+        self.far = (1 + r) * ray - t
+
+
+def describe(heads: DenseHeads, backbone, images: Tensor) -> tuple[Tensor, Tensor]:
+    """Unit descriptors (N, d, n) and object-cell flags (N, n) of crops (N, 3, S, S)."""
+    with torch.no_grad():
+        hc = hypercolumn(backbone, images)
+        desc = heads.descriptor(hc).flatten(2)
+        obj = (heads.objectness(hc)[:, 0] > 0).flatten(1)
+    return desc, obj
+
+
+def build_votes(desc: Tensor, obj: Tensor, K: np.ndarray | Tensor, size: int,
+                weight: float = WEIGHT) -> DenseVotes:
+    """Mutual matches among object cells for every ordered pair -> DenseVotes."""
+    n, cells = desc.shape[0], int(round(math.sqrt(desc.shape[-1])))
+    pairs: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
+    for i in range(n):
+        for j in range(i + 1, n):
+            ia, ib = torch.nonzero(obj[i])[:, 0], torch.nonzero(obj[j])[:, 0]
+            s, d = mutual_matches(desc[i][:, ia], desc[j][:, ib])
+            pairs[i, j] = (ia[s], ib[d])
+            pairs[j, i] = (ib[d], ia[s])
+    kmax = max((len(v[0]) for v in pairs.values()), default=0)
+    src = torch.zeros(n, n, kmax, 2)
+    dst = torch.zeros(n, n, kmax, 2)
+    valid = torch.zeros(n, n, kmax, dtype=torch.bool)
+    for (i, j), (a, b) in pairs.items():
+        k = len(a)
+        src[i, j, :k] = _cell_pixels(a, cells)
+        dst[i, j, :k] = _cell_pixels(b, cells)
+        valid[i, j, :k] = True
+    return DenseVotes(src, dst, valid, torch.as_tensor(np.asarray(K), dtype=torch.float32),
+                      size, weight)
+
+
+def _cell_pixels(idx: Tensor, cells: int) -> Tensor:
+    """Pixel centres (K, 2) (u, v) of flat cell indices."""
+    return torch.stack([idx % cells, idx // cells], 1).float() * STRIDE + STRIDE / 2
