@@ -36,15 +36,8 @@ from descriptor_matching import (  # noqa: E402  (what the pair benches share)
 from relpose_cli.eval.metrics import accuracy_row
 from relpose_cli.geometry.rotations import rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
+from relpose_cli.model.dense_votes import mutual_matches
 from relpose_cli.model.descriptors import STRIDE, hypercolumn
-
-
-def mutual_matches(a: torch.Tensor, b: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """Cell indices (K,) of mutual nearest neighbours between unit descriptors (dim, n) x2."""
-    sim = a.T @ b
-    fwd, bwd = sim.argmax(1), sim.argmax(0)
-    keep = bwd[fwd] == torch.arange(len(fwd))
-    return torch.nonzero(keep)[:, 0].numpy(), fwd[keep].numpy()
 
 
 def cell_pixels(idx: np.ndarray, cells: int) -> np.ndarray:
@@ -121,7 +114,7 @@ def main() -> None:
             best = grid[int(energy.argmax())].double()
             desc = head(hypercolumn(backbone, x))
             cells = desc.shape[-1]
-            src, dst = mutual_matches(desc[0].flatten(1), desc[1].flatten(1))
+            src, dst = (m.numpy() for m in mutual_matches(desc[0].flatten(1), desc[1].flatten(1)))
             R2, inliers = two_view_rotation(cell_pixels(src, cells), cell_pixels(dst, cells),
                                             cam_i.K, cam_j.K, args.threshold)
             d = float(np.linalg.norm(cam_i.t))
