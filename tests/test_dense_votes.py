@@ -18,10 +18,10 @@ from relpose_cli.model.dense_votes import (
     DenseHeads,
     DenseVotes,
     build_votes,
-    crop_intrinsics,
     load_heads,
     mutual_matches,
     object_cells,
+    photo_crop_intrinsics,
     save_heads,
 )
 from relpose_cli.synthetic import sequences
@@ -100,7 +100,7 @@ def test_per_pair_rotations_equal_shared_ones_and_blur_widens():
 def test_crop_intrinsics_match_the_renderer():
     full = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     box = (200.0, 100.0, 400.0, 300.0)
-    mine = crop_intrinsics(500.0, box, 640, 480, SIZE)
+    mine = photo_crop_intrinsics(500.0, box, 640, 480, SIZE)
     assert np.allclose(mine, sequences.crop_intrinsics(full, np.array(box), SIZE))
 
 

@@ -111,10 +111,10 @@ def _dense_votes(crops, images, prior: np.ndarray | None):
     default field of view without one)."""
     from relpose_cli.geometry.cameras import default_focal
     from relpose_cli.inference.pipeline import dense_votes_for
-    from relpose_cli.model.dense_votes import crop_intrinsics
+    from relpose_cli.model.dense_votes import photo_crop_intrinsics
 
-    K = [crop_intrinsics(prior[k] if prior is not None else default_focal(c.width, c.height),
-                         c.box, c.width, c.height, images.shape[-1])
+    K = [photo_crop_intrinsics(prior[k] if prior is not None else default_focal(c.width, c.height),
+                               c.box, c.width, c.height, images.shape[-1])
          for k, c in enumerate(crops)]
     return dense_votes_for(images, np.stack(K))
 

@@ -83,7 +83,7 @@ def load_heads(path: Path = BUNDLED_HEADS) -> DenseHeads:
     return heads.eval()
 
 
-def crop_intrinsics(focal: float, box, width: int, height: int, size: int) -> np.ndarray:
+def photo_crop_intrinsics(focal: float, box, width: int, height: int, size: int) -> np.ndarray:
     """K (3, 3) of the (size, size) crop of the square `box` (x1, y1, x2, y2) of a photo
     (width x height, principal point at its centre) with focal `focal` px."""
     x1, y1, x2, _ = (float(v) for v in box)
