@@ -157,3 +157,18 @@ def test_table_and_scorer_add_the_votes():
     got = scorer.score_pairs([(0, 1)], Rq)
     want = ModelScorer(model, feats).score_pairs([(0, 1)], Rq) + extra[:5].double()
     assert torch.allclose(got, want, atol=1e-3)
+
+
+def test_eval_crop_intrinsics_and_votes_without_them():
+    from relpose_cli.data.co3d import Sequence
+    from relpose_cli.eval.evaluate import InMemoryDataset, Views, model_estimator
+
+    K = np.array([[224.0, 0, 112], [0, 224.0, 112], [0, 0, 1]])
+    seq = Sequence(name="s", category="c", image_paths=[], R=np.tile(np.eye(3), (2, 1, 1)),
+                   t=np.zeros((2, 3)), K=np.stack([K, K]), sizes=np.full((2, 2), 224))
+    got = InMemoryDataset("synthetic", [seq], {}).crop_intrinsics(seq, [1], 160)
+    assert np.allclose(got[0], [[160.0, 0, 80], [0, 160.0, 80], [0, 0, 1]])
+    estimate = model_estimator(FakeModel(), votes=True)
+    views = Views(crops=np.zeros((2, 8, 8, 3), np.uint8))
+    with pytest.raises(RelposeError, match="intrinsics"):
+        estimate(views, "mst")

@@ -170,7 +170,7 @@ def test_reports(tmp_path):
 def fake_models(monkeypatch):
     """CLI runs without a network: no model, the estimator maps CO3D crops back to their GT."""
 
-    def fake_model_estimator(model, regression, iterations=None, samples=None):
+    def fake_model_estimator(model, regression, iterations=None, samples=None, votes=False):
         def estimate(views, method):
             # the CLI test fixture's rotations are recovered from the source file names
             R = np.stack([_GT[str(p)] for p in views.paths])

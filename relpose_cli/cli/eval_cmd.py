@@ -182,6 +182,9 @@ def main(
     box: Annotated[str, typer.Option("--box", help="folder: photo sets without bboxes.json or "
                                      "masks/ get automatic boxes (auto) or the whole image.")
                    ] = "auto",
+    votes: Annotated[bool, typer.Option(
+        "--votes/--no-votes", help="Add the dense-vote energy to the learned methods "
+        "(experimental; synthetic only: it needs the crops' intrinsics).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or tables.")] = False,
 ) -> None:
     """Evaluate rotation accuracy (Acc@15 / Acc@30 of every ordered pair's relative rotation).
@@ -201,7 +204,8 @@ def main(
     cfg = ev.EvalConfig(ns=_parse_ns(n), sampling=sampling, methods=methods, seed=seed,
                         shard=shard_t, dataset=dataset,
                         extra={"split": split, "subset": subset, "categories": categories,
-                               "iterations": iterations, "samples": samples})
+                               "iterations": iterations, "samples": samples,
+                               "dense_votes": votes})
     cfg.check()
     from relpose_cli.data.autobox import check_mode
 
@@ -216,7 +220,7 @@ def main(
         cfg.extra["model"] = model_id(model)
     data = _make_dataset(dataset, root, _split_list(categories), split, subset, size, seed,
                          objects, views, box)
-    estimator = ev.model_estimator(model, regression, iterations, samples)
+    estimator = ev.model_estimator(model, regression, iterations, samples, votes=votes)
     seqs = ev.shard_sequences(data.sequences(), shard_t)
     with progress(quiet or (dist is not None and dist[0] != 0)) as bar:
         task = bar.add_task("evaluating", total=len(seqs))

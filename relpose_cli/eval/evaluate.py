@@ -61,7 +61,8 @@ class Views:
     datasets). seed: per-sequence seed for stochastic solvers. known: for "novel-view" only,
     (N-1, 3, 3) ground-truth R_cam_from_world of the first N-1 views; the last view is new.
     For the geometry methods only: frames, N full images (H, W, 3) uint8; boxes (N, 4) object
-    boxes (x1, y1, x2, y2) in their pixels (None = whole images).
+    boxes (x1, y1, x2, y2) in their pixels (None = whole images). intrinsics: (N, 3, 3) of the
+    crops where the dataset knows them (the dense votes need them).
     """
 
     crops: np.ndarray
@@ -70,6 +71,7 @@ class Views:
     known: np.ndarray | None = None
     frames: list[np.ndarray] | None = None
     boxes: np.ndarray | None = None
+    intrinsics: np.ndarray | None = None
 
 
 # views, method -> (N, 3, 3) R_cam_from_world (any gauge, except "novel-view": the gauge of known)
@@ -174,6 +176,8 @@ def evaluate_sequence(
                 seed=seed,
                 known=R_gt[:-1] if method == "novel-view" else None,
             )
+            if hasattr(dataset, "crop_intrinsics"):
+                views.intrinsics = dataset.crop_intrinsics(seq, idx, cfg.image_size)
             if method in GEOMETRY_METHODS:
                 need = [int(i) for i in idx if int(i) not in full]
                 if need:
@@ -425,6 +429,7 @@ def model_estimator(
     iterations: int | None = None,
     samples: int | None = None,
     register_samples: int = 2000,
+    votes: bool = False,
 ) -> Estimator:
     """An Estimator running RelPose solvers (`model`), the regression baseline and COLMAP.
 
@@ -432,11 +437,21 @@ def model_estimator(
     RegressionModel (needed for "regression"). iterations / samples: solver overrides (None =
     the pipeline's defaults; the "-faithful" method uses the paper's settings). "hybrid" and
     "geometry-only" are `relpose solve --geometry auto` / `only` on Views.frames / boxes (the
-    reconstruction inside the timed call).
+    reconstruction inside the timed call). votes: add the dense-vote term to the learned
+    methods (needs Views.intrinsics; `relpose solve --votes`).
     """
     import torch
 
     from relpose_cli.data.images import to_tensor
+
+    def dense(views: Views, images):
+        if not votes:
+            return None
+        from relpose_cli.inference.pipeline import dense_votes_for
+
+        K = needs(views.intrinsics, "--votes",
+                  "the crops' intrinsics, which only --dataset synthetic gives")
+        return dense_votes_for(images, K)
 
     def needs(obj: Any, method: str, what: str) -> Any:
         if obj is None:
@@ -467,7 +482,8 @@ def model_estimator(
             net = needs(model, method, "a RelPose model (--weights)")
             with torch.no_grad():
                 res = colmap_hybrid_rotations(net, images, recon, seed=views.seed,
-                                              iterations=iterations, samples=samples)
+                                              iterations=iterations, samples=samples,
+                                              votes=dense(views, images))
             return res.rotations.detach().double().numpy()
         net = needs(model, method, "a RelPose model (--weights)")
         if method == "novel-view":
@@ -477,7 +493,7 @@ def model_estimator(
             fixed = {k: torch.as_tensor(R) for k, R in enumerate(known)}
             with torch.no_grad():
                 res = register_rotations(net, images, fixed, seed=views.seed,
-                                         samples=register_samples)
+                                         samples=register_samples, votes=dense(views, images))
             return res.rotations.detach().double().numpy()
         from relpose_cli.inference.pipeline import estimate_rotations
 
@@ -486,7 +502,7 @@ def model_estimator(
         with torch.no_grad():
             res = estimate_rotations(
                 net, images, method=base, seed=views.seed, iterations=iterations,
-                samples=samples, faithful=faithful,
+                samples=samples, faithful=faithful, votes=dense(views, images),
             )
         return res.rotations.detach().double().numpy()
 
@@ -566,6 +582,13 @@ class InMemoryDataset:
         so a frame is its crop."""
         imgs = self._images[f"{seq.category}/{seq.name}"][list(indices)]
         return list(imgs), None
+
+    def crop_intrinsics(self, seq: Sequence, indices: Any, size: int) -> np.ndarray:
+        """(k, 3, 3) intrinsics of the crops `load_crops` gives (seq.K is the renders')."""
+        idx = np.asarray(indices, dtype=np.int64)
+        K = np.asarray(seq.K, dtype=np.float64)[idx].copy()
+        K[:, :2] *= (size / np.asarray(seq.sizes, dtype=np.float64)[idx, 0])[:, None, None]
+        return K
 
     def load_crops(self, seq: Sequence, indices: Any, size: int) -> np.ndarray:
         from PIL import Image
