@@ -36,13 +36,8 @@ from descriptor_matching import (  # noqa: E402  (what the pair benches share)
 from relpose_cli.eval.metrics import accuracy_row
 from relpose_cli.geometry.rotations import rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
-from relpose_cli.model.dense_votes import mutual_matches
-from relpose_cli.model.descriptors import STRIDE, hypercolumn
-
-
-def cell_pixels(idx: np.ndarray, cells: int) -> np.ndarray:
-    """Pixel centres (K, 2) of flat cell indices."""
-    return np.stack([idx % cells, idx // cells], 1) * STRIDE + STRIDE / 2
+from relpose_cli.model.dense_votes import cell_pixels, mutual_matches
+from relpose_cli.model.descriptors import hypercolumn
 
 
 def two_view_rotation(p_i: np.ndarray, p_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray,
@@ -114,12 +109,11 @@ def main() -> None:
             best = grid[int(energy.argmax())].double()
             desc = head(hypercolumn(backbone, x))
             cells = desc.shape[-1]
-            src, dst = (m.numpy() for m in mutual_matches(desc[0].flatten(1), desc[1].flatten(1)))
-            R2, inliers = two_view_rotation(cell_pixels(src, cells), cell_pixels(dst, cells),
-                                            cam_i.K, cam_j.K, args.threshold)
+            src, dst = mutual_matches(desc[0].flatten(1), desc[1].flatten(1))
+            p_i, p_j = (cell_pixels(m, cells).double().numpy() for m in (src, dst))
+            R2, inliers = two_view_rotation(p_i, p_j, cam_i.K, cam_j.K, args.threshold)
             d = float(np.linalg.norm(cam_i.t))
-            votes = epipolar_votes(cell_pixels(src, cells), cell_pixels(dst, cells), cam_i.K,
-                                   cam_j.K, grid, d, args.threshold)
+            votes = epipolar_votes(p_i, p_j, cam_i.K, cam_j.K, grid, d, args.threshold)
             R_true = torch.from_numpy(cam_j.R @ cam_i.R.T)
             errs["epipolar votes"].append(_angle(grid[int(votes.argmax())].double() @ R_true.T))
             mixed = votes + args.vote_weight * (energy - energy.max())

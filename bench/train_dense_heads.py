@@ -16,6 +16,7 @@ as the bundle `relpose` loads (`--bundle`, default the package's weights folder)
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -26,9 +27,11 @@ import torch.nn.functional as F
 from relpose_cli.data.images import to_tensor
 from relpose_cli.model.backbone import EfficientNetLite0
 from relpose_cli.model.dense_votes import BUNDLED_HEADS, DenseHeads, object_cells, save_heads
-from relpose_cli.model.descriptors import STRIDE, cell_targets, hypercolumn, info_nce
-from relpose_cli.synthetic.correspondences import correspondences
+from relpose_cli.model.descriptors import hypercolumn, info_nce
 from relpose_cli.synthetic.sequences import shard_views
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from descriptor_matching import pair_labels  # noqa: E402  (the first stage's cell labels)
 
 SAVE_EVERY = 300.0  # seconds between checkpoints
 
@@ -54,11 +57,8 @@ def load_caches(folders: list[Path]) -> tuple[list[dict], list[torch.Tensor]]:
 def pair_loss(heads: DenseHeads, seq: dict, feats: torch.Tensor, i: int, j: int
               ) -> torch.Tensor | None:
     """InfoNCE of views i -> j of one sequence, None with fewer than 4 visible cell matches."""
-    depth = seq["depth"].astype(np.float32)
-    c = correspondences(depth[i], seq["cams"][i], depth[j], seq["cams"][j], stride=STRIDE)
-    cells = feats.shape[-1]
-    src, dst = cell_targets(torch.from_numpy(c.pixels_i), torch.from_numpy(c.pixels_j),
-                            torch.from_numpy(c.visible), cells)
+    full = {"depth": seq["depth"].astype(np.float32), "cams": seq["cams"]}
+    src, dst, _ = pair_labels(full, i, j, feats.shape[-1])
     if len(src) < 4:
         return None
     d = heads.descriptor(feats[[i, j]].float())

@@ -206,13 +206,13 @@ def build_votes(desc: Tensor, obj: Tensor, K: np.ndarray | Tensor, size: int,
     valid = torch.zeros(n, n, kmax, dtype=torch.bool)
     for (i, j), (a, b) in pairs.items():
         k = len(a)
-        src[i, j, :k] = _cell_pixels(a, cells)
-        dst[i, j, :k] = _cell_pixels(b, cells)
+        src[i, j, :k] = cell_pixels(a, cells)
+        dst[i, j, :k] = cell_pixels(b, cells)
         valid[i, j, :k] = True
     return DenseVotes(src, dst, valid, torch.as_tensor(np.asarray(K), dtype=torch.float32),
                       size, weight)
 
 
-def _cell_pixels(idx: Tensor, cells: int) -> Tensor:
+def cell_pixels(idx: Tensor, cells: int) -> Tensor:
     """Pixel centres (K, 2) (u, v) of flat cell indices."""
     return torch.stack([idx % cells, idx // cells], 1).float() * STRIDE + STRIDE / 2
