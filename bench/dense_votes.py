@@ -8,8 +8,11 @@ Two tables, the same pairs and sequences for both rows:
   `relpose solve --geometry off`) of `--sequences` random sequences with all their views:
   Acc@15 / Acc@30 over all ordered pairs, and seconds per solve (votes included);
 then the objectness head's IoU with the cells on the object, over those sequences' crops.
+`--variants` adds vote rows with other settings (weight, match confidence, a cap on the
+matches, another heads bundle), all on the same pairs and sequences.
 
     python bench/dense_votes.py cache/d17_test --pairs 600 --sequences 128
+    python bench/dense_votes.py cache/d17_val --variants ",0.1:0.01,::64,:::runs/tuned/heads.pt"
 """
 
 from __future__ import annotations
@@ -59,40 +62,60 @@ def objectness_iou(seqs: list, picks: np.ndarray) -> list[float]:
     return out
 
 
-def pairwise(model, seqs: list, n_pairs: int, rng: np.random.Generator) -> dict[str, list]:
+def variants(spec: str) -> dict[str, dict | None]:
+    """Rows: the model alone, then one per `weight:confidence:max_matches:heads` of the
+    comma-separated spec (an empty field: the module's default; heads: a bundle's path)."""
+    rows: dict[str, dict | None] = {"bundled model": None}
+    for item in spec.split(","):
+        w, c, k, h = (item.split(":") + ["", "", ""])[:4]
+        opts: dict = {"weight": float(w)} if w else {}
+        if h:
+            opts["heads"] = Path(h)
+        if c:
+            opts["confidence"] = float(c)
+        if k:
+            opts["max_matches"] = int(k)
+        rows["model + dense votes" + (f" ({item})" if item else "")] = opts
+    return rows
+
+
+def pairwise(model, seqs: list, n_pairs: int, rng: np.random.Generator,
+             rows: dict[str, dict | None]) -> dict[str, list]:
     """Top-1 errors (degrees) of each row, and the baselines, over random ordered view pairs."""
     grid = healpix_grid(2)
-    errors: dict[str, list] = {"bundled model": [], "model + dense votes": [], "baseline": []}
+    errors: dict[str, list] = {name: [] for name in rows} | {"baseline": []}
     ii, jj = torch.tensor([0]), torch.tensor([1])
     for _ in range(n_pairs):
         images, cams, _ = seqs[int(rng.integers(len(seqs)))]
         i, j = (int(v) for v in rng.choice(len(images), 2, replace=False))
         x = to_tensor([images[i], images[j]])
+        K = np.stack([cams[i].K, cams[j].K])
+        R_true = torch.from_numpy(cams[j].R @ cams[i].R.T).float()
         with torch.no_grad():
             feats = model.encode(x)
             energy = model.energies(feats[:1], feats[1:], grid)[0]
-            votes = dense_votes_for(x, np.stack([cams[i].K, cams[j].K]))
-            both = energy + votes.terms(ii, jj, grid)[0]
-        R_true = torch.from_numpy(cams[j].R @ cams[i].R.T).float()
-        for name, e in (("bundled model", energy), ("model + dense votes", both)):
-            err = rotation_angle(grid[int(e.argmax())] @ R_true.T)
-            errors[name].append(math.degrees(float(err)))
+            for name, opts in rows.items():
+                e = energy if opts is None else (
+                    energy + dense_votes_for(x, K, **opts).terms(ii, jj, grid)[0])
+                err = rotation_angle(grid[int(e.argmax())] @ R_true.T)
+                errors[name].append(math.degrees(float(err)))
         errors["baseline"].append(math.degrees(float(rotation_angle(R_true))))
     return errors
 
 
-def joint(model, seqs: list, picks: np.ndarray) -> dict[str, tuple[list, float]]:
+def joint(model, seqs: list, picks: np.ndarray,
+          rows: dict[str, dict | None]) -> dict[str, tuple[list, float]]:
     """Relative-rotation errors of every ordered pair and the seconds, per row."""
     out: dict[str, tuple[list, float]] = {}
-    for name in ("bundled model", "model + dense votes"):
+    for name, opts in rows.items():
         errs, secs = [], 0.0
         for s in picks:
             images, cams, _ = seqs[int(s)]
             x = to_tensor(list(images))
             start = time.perf_counter()
             with torch.no_grad():
-                votes = (dense_votes_for(x, np.stack([c.K for c in cams]))
-                         if name != "bundled model" else None)
+                votes = (None if opts is None
+                         else dense_votes_for(x, np.stack([c.K for c in cams]), **opts))
                 res = estimate_rotations(model, x, seed=int(s), votes=votes)
             secs += time.perf_counter() - start
             R_gt = np.stack([c.R for c in cams])
@@ -108,7 +131,11 @@ def main() -> None:
     ap.add_argument("--sequences", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--variants", default="", help="comma-separated weight:confidence:max_matches"
+                    ":heads of the vote rows (empty fields: the defaults; default: one row of "
+                    "defaults)")
     args = ap.parse_args()
+    rows = variants(args.variants)
     torch.set_num_threads(args.threads)
     model = load_model(None)
     seqs = load_sequences(args.cache)
@@ -116,7 +143,7 @@ def main() -> None:
     print(f"{args.cache}: {len(seqs)} sequences; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} CPUs\n")
     if args.pairs:
-        errors = pairwise(model, seqs, args.pairs, rng)
+        errors = pairwise(model, seqs, args.pairs, rng, rows)
         b = torch.tensor(errors.pop("baseline"))
         counts = [int(m.sum()) for m in (b < 45, (b >= 45) & (b < 90), b >= 90)]
         print(f"Pairwise top-1, level-2 grid, {args.pairs} pairs ({counts[0]} / {counts[1]} / "
@@ -133,7 +160,7 @@ def main() -> None:
               f"{views} views:\n")
         print("| energy | Acc@15 | Acc@30 | s per solve |")
         print("|---|---|---|---|")
-        for name, (errs, secs) in joint(model, seqs, picks).items():
+        for name, (errs, secs) in joint(model, seqs, picks, rows).items():
             e = np.asarray(errs)
             print(f"| {name} | {np.mean(e < 15):.3f} | {np.mean(e < 30):.3f} | {secs:.2f} |",
                   flush=True)

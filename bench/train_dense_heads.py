@@ -1,13 +1,16 @@
 """Train the dense-vote heads (relpose_cli/model/dense_votes.py) on depth caches of renders.
 
-Both heads read the stride-8 hypercolumn of the ImageNet EfficientNet-Lite0, computed once per
-crop and kept in memory (float16):
+Both heads read the stride-8 hypercolumn of the ImageNet EfficientNet-Lite0, whose three tapped
+maps are computed once per crop and kept in memory (float16):
 - the descriptor head, `--minutes` of InfoNCE on the ground-truth cell correspondences of random
   view pairs (`descriptors.info_nce`; every cell of the other view is a negative), 16 pairs a step;
 - the objectness head, `--objectness-minutes` of per-cell binary cross-entropy against "more than
   half of the cell's pixels are on the object" (finite depth).
-Checkpoints go to `--out` every 5 minutes and a rerun resumes from them; the result is written
-as the bundle `relpose` loads (`--bundle`, default the package's weights folder).
+`--tune` also fine-tunes, with the descriptor head, a copy of the backbone blocks that make the
+middle (stride-16) map (`dense_votes.tuned_blocks`); `--init` starts from a bundle (with
+`--objectness-minutes 0` its objectness head is kept). Checkpoints go to `--out` every 5
+minutes and a rerun resumes from them; the result is written as the bundle `relpose` loads
+(`--bundle`, default the package's weights folder).
 
     python bench/train_dense_heads.py cache/d17_train cache/dense_train --minutes 35 \
         --objectness-minutes 5 --out runs/dense_heads --threads 1
@@ -26,8 +29,15 @@ import torch.nn.functional as F
 
 from relpose_cli.data.images import to_tensor
 from relpose_cli.model.backbone import EfficientNetLite0
-from relpose_cli.model.dense_votes import BUNDLED_HEADS, DenseHeads, object_cells, save_heads
-from relpose_cli.model.descriptors import hypercolumn, info_nce
+from relpose_cli.model.dense_votes import (
+    BUNDLED_HEADS,
+    DenseHeads,
+    load_heads,
+    object_cells,
+    save_heads,
+    tuned_blocks,
+)
+from relpose_cli.model.descriptors import info_nce, stack_taps, taps
 from relpose_cli.synthetic.sequences import shard_views
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -36,10 +46,9 @@ from descriptor_matching import pair_labels  # noqa: E402  (the first stage's ce
 SAVE_EVERY = 300.0  # seconds between checkpoints
 
 
-def load_caches(folders: list[Path]) -> tuple[list[dict], list[torch.Tensor]]:
+def load_caches(folders: list[Path], net) -> tuple[list[dict], list[list[torch.Tensor]]]:
     """Every sequence of the caches' shards (any *.npz, so linked folders work): depth and crop
-    cameras, and its views' hypercolumns (V, 472, h, w) float16."""
-    net = EfficientNetLite0(pretrained=True).eval()
+    cameras, and its views' tapped maps (`descriptors.taps`, float16)."""
     seqs, feats = [], []
     with torch.no_grad():
         for folder in folders:
@@ -49,26 +58,35 @@ def load_caches(folders: list[Path]) -> tuple[list[dict], list[torch.Tensor]]:
                 for i in range(len(images)):
                     depth, cams = shard_views(path, i)
                     seqs.append({"depth": depth.astype(np.float16), "cams": cams})
-                    feats.append(hypercolumn(net, to_tensor(list(images[i]))).half())
+                    feats.append([m.half() for m in taps(net, to_tensor(list(images[i])))])
                 print(f"{path}: {len(seqs)} sequences", flush=True)
     return seqs, feats
 
 
-def pair_loss(heads: DenseHeads, seq: dict, feats: torch.Tensor, i: int, j: int
-              ) -> torch.Tensor | None:
-    """InfoNCE of views i -> j of one sequence, None with fewer than 4 visible cell matches."""
-    full = {"depth": seq["depth"].astype(np.float32), "cams": seq["cams"]}
-    src, dst, _ = pair_labels(full, i, j, feats.shape[-1])
-    if len(src) < 4:
+def descriptor_loss(heads: DenseHeads, seqs: list[dict], feats: list, picks: list
+                    ) -> torch.Tensor | None:
+    """Mean InfoNCE over view pairs (s, i, j) of the sequences (i -> j; pairs with fewer than 4
+    visible cell matches are skipped); the descriptors of all their crops in one batch."""
+    labels, crops = [], []
+    for s, i, j in picks:
+        full = {"depth": seqs[s]["depth"].astype(np.float32), "cams": seqs[s]["cams"]}
+        src, dst, _ = pair_labels(full, i, j, feats[s][0].shape[-1])
+        if len(src) >= 4:
+            labels.append((src, dst))
+            crops.extend([(s, i), (s, j)])
+    if not labels:
         return None
-    d = heads.descriptor(feats[[i, j]].float())
-    return info_nce(d[0], d[1], src, dst, heads.descriptor.log_scale.exp())
+    maps = [torch.stack([feats[s][k][v] for s, v in crops]).float() for k in range(3)]
+    d = heads.descriptors(maps)
+    scale = heads.descriptor.log_scale.exp()
+    return torch.stack([info_nce(d[2 * n], d[2 * n + 1], src, dst, scale)
+                        for n, (src, dst) in enumerate(labels)]).mean()
 
 
-def object_loss(heads: DenseHeads, seq: dict, feats: torch.Tensor) -> torch.Tensor:
+def object_loss(heads: DenseHeads, seq: dict, feats: list) -> torch.Tensor:
     """Per-cell binary cross-entropy of the objectness logits of a sequence's views."""
-    target = object_cells(np.isfinite(seq["depth"]), feats.shape[-1])
-    logits = heads.objectness(feats.float())[:, 0]
+    target = object_cells(np.isfinite(seq["depth"]), feats[0].shape[-1])
+    logits = heads.objectness(stack_taps([m.float() for m in feats]))[:, 0]
     return F.binary_cross_entropy_with_logits(logits, torch.from_numpy(target).float())
 
 
@@ -80,6 +98,9 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=16, help="view pairs per descriptor step")
     ap.add_argument("--out", type=Path, default=Path("runs/dense_heads"))
     ap.add_argument("--bundle", type=Path, default=BUNDLED_HEADS)
+    ap.add_argument("--tune", action="store_true", help="fine-tune the stride-16 blocks too")
+    ap.add_argument("--init", type=Path, help="start from this bundle")
+    ap.add_argument("--lr", type=float, default=1e-3, help="descriptor head (tuned blocks: 0.1x)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -88,15 +109,24 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    seqs, feats = load_caches(args.caches)
+    net = EfficientNetLite0(pretrained=True).eval()
+    seqs, feats = load_caches(args.caches, net)
     print(f"hypercolumns of {len(seqs)} sequences in {time.time() - t0:.0f} s", flush=True)
 
     heads = DenseHeads()
+    if args.init is not None:
+        heads = load_heads(args.init)
+    if args.tune and heads.tuned is None:
+        heads.tuned = tuned_blocks(net)
+    heads.eval()  # the tuned blocks keep ImageNet's BatchNorm statistics
 
     def optimiser(stage: str) -> torch.optim.Optimizer:
-        """Each stage trains its own head."""
+        """Each stage trains its own head (the descriptor's with the tuned blocks)."""
         if stage == "descriptor":
-            return torch.optim.AdamW(heads.descriptor.parameters(), lr=1e-3, weight_decay=1e-4)
+            groups = [{"params": heads.descriptor.parameters(), "lr": args.lr}]
+            if heads.tuned is not None:
+                groups.append({"params": heads.tuned.parameters(), "lr": 0.1 * args.lr})
+            return torch.optim.AdamW(groups, weight_decay=1e-4)
         return torch.optim.AdamW(heads.objectness.parameters(), lr=1e-3)
 
     ckpt = args.out / "checkpoint.pt"
@@ -123,15 +153,13 @@ def main() -> None:
         last_save, start = time.time(), time.time() - state["seconds"]
         while time.time() - start < 60 * minutes:
             if name == "descriptor":
-                losses = []
+                picks = []
                 for s in rng.integers(len(seqs), size=args.pairs):
-                    i, j = (int(v) for v in rng.choice(len(feats[s]), 2, replace=False))
-                    loss = pair_loss(heads, seqs[s], feats[s], i, j)
-                    if loss is not None:
-                        losses.append(loss)
-                if not losses:
+                    i, j = (int(v) for v in rng.choice(len(feats[s][0]), 2, replace=False))
+                    picks.append((int(s), i, j))
+                loss = descriptor_loss(heads, seqs, feats, picks)
+                if loss is None:
                     continue
-                loss = torch.stack(losses).mean()
             else:
                 picks = rng.integers(len(seqs), size=8)
                 loss = torch.stack([object_loss(heads, seqs[s], feats[s]) for s in picks]).mean()
@@ -154,7 +182,8 @@ def main() -> None:
     meta = {"caches": [str(c) for c in args.caches], "sequences": len(seqs),
             "descriptor_minutes": args.minutes, "objectness_minutes": args.objectness_minutes,
             "descriptor_steps": state.get("descriptor_steps"), "objectness_steps": state["steps"],
-            "seed": args.seed}
+            "seed": args.seed, "tuned": heads.tuned is not None,
+            "init": None if args.init is None else str(args.init)}
     save_heads(heads, args.bundle, meta)
     print(f"wrote {args.bundle}: {meta}", flush=True)
 

@@ -97,6 +97,42 @@ def test_per_pair_rotations_equal_shared_ones_and_blur_widens():
     assert not torch.allclose(votes.terms(ii, jj, grid, blur=4.0), shared)
 
 
+def test_inlier_priors_weigh_each_match():
+    R = Rotation.from_euler("y", 40.0, degrees=True).as_matrix()
+    p_i, p_j = sphere_matches(R, n=40)
+    rng = np.random.default_rng(2)
+    junk_i, junk_j = rng.uniform(20, 140, (60, 2)), rng.uniform(20, 140, (60, 2))
+    votes = one_pair(np.concatenate([p_i, junk_i]), np.concatenate([p_j, junk_j]))
+    grid = healpix_grid(3)
+    ii, jj = torch.tensor([0]), torch.tensor([1])
+
+    def error(prior: torch.Tensor) -> float:
+        votes.inlier_prior = prior[None, None].expand(2, 2, -1)
+        best = grid[int(votes.terms(ii, jj, grid)[0].argmax())]
+        return math.degrees(float(geodesic_distance(best, torch.from_numpy(R).float())))
+
+    good, bad = torch.full((40,), 0.9), torch.full((60,), 0.9)
+    assert error(torch.cat([good, bad * 0.01])) < 15.0  # the junk barely votes
+    assert error(torch.cat([good * 0.01, bad])) > 20.0  # the junk outvotes the true matches
+    votes.inlier_prior = torch.zeros(2, 2, 100)
+    assert torch.all(votes.terms(ii, jj, grid) == 0)  # prior 0: no vote at all
+
+
+def test_confident_matches_and_the_cap():
+    a = torch.nn.functional.normalize(torch.eye(4) + 0.3 * torch.rand(4, 4), dim=0)
+    b = a[:, [2, 0, 3, 1]]
+    b[:, 3] = torch.nn.functional.normalize(b[:, 3] + a[:, 2], dim=0)  # a blurred copy of cell 1
+    desc, obj = torch.stack([a, b]), torch.ones(2, 4, dtype=torch.bool)
+    votes = build_votes(desc, obj, np.stack([K, K]), 16, confidence=0.01)
+    prior = votes.inlier_prior[0, 1][votes.valid[0, 1]]
+    assert torch.all((prior > 0) & (prior < 1))
+    capped = build_votes(desc, obj, np.stack([K, K]), 16, confidence=0.01, max_matches=2)
+    assert int(capped.valid[0, 1].sum()) == 2
+    kept = capped.inlier_prior[0, 1][capped.valid[0, 1]]
+    assert torch.allclose(kept.sort().values, prior.sort().values[-2:])  # the two best
+    assert build_votes(desc, obj, np.stack([K, K]), 16).inlier_prior is None
+
+
 def test_crop_intrinsics_match_the_renderer():
     full = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     box = (200.0, 100.0, 400.0, 300.0)
@@ -136,6 +172,28 @@ def test_heads_round_trip_and_bad_files(tmp_path):
         load_heads(tmp_path / "other.pt")
 
 
+def test_tuned_heads_start_as_imagenet_and_round_trip(tmp_path):
+    from relpose_cli.model.backbone import EfficientNetLite0
+    from relpose_cli.model.dense_votes import tuned_blocks
+    from relpose_cli.model.descriptors import taps
+
+    torch.manual_seed(0)
+    net = EfficientNetLite0(pretrained=True).eval()
+    maps = taps(net, torch.randn(2, 3, 64, 64))
+    heads = DenseHeads().eval()
+    plain = heads.descriptors(maps)
+    heads.tuned = tuned_blocks(net).eval()
+    assert torch.allclose(heads.descriptors(maps), plain, atol=1e-5)  # a copy: same at first
+    with torch.no_grad():
+        for p in heads.tuned.parameters():
+            p.add_(0.2 * p.std() * torch.randn_like(p))
+    assert not torch.allclose(heads.descriptors(maps), plain, atol=1e-3)  # its own weights
+    save_heads(heads, tmp_path / "tuned.pt", {})
+    back = load_heads(tmp_path / "tuned.pt")
+    assert back.tuned is not None
+    assert torch.allclose(back.descriptors(maps), heads.descriptors(maps), atol=2e-2)
+
+
 def test_bundled_heads_load():
     heads = load_heads()
     assert isinstance(heads, DenseHeads) and not heads.training
@@ -172,3 +230,40 @@ def test_eval_crop_intrinsics_and_votes_without_them():
     views = Views(crops=np.zeros((2, 8, 8, 3), np.uint8))
     with pytest.raises(RelposeError, match="intrinsics"):
         estimate(views, "mst")
+
+
+def test_training_the_heads_resumes_from_its_checkpoint(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from relpose_cli.synthetic.procedural import procedural_spec
+    from relpose_cli.synthetic.render import get_renderer
+    from relpose_cli.synthetic.sequences import build_cache
+
+    try:
+        get_renderer()
+    except Exception as e:  # noqa: BLE001 - no headless GL on this machine
+        pytest.skip(f"no renderer: {e}")
+    cache = tmp_path / "cache"
+    build_cache(cache, n_sequences=2, views_per_seq=3, image_size=64, quiet=True, depth=True,
+                objects=[procedural_spec("toy_car", 1), procedural_spec("mug", 2)], realism=0.0)
+    script = Path(__file__).resolve().parents[1] / "bench" / "train_dense_heads.py"
+
+    def train(objectness_minutes: float) -> str:
+        res = subprocess.run(
+            [sys.executable, str(script), str(cache), "--minutes", "0.02", "--tune",
+             "--objectness-minutes", str(objectness_minutes), "--pairs", "2",
+             "--out", str(tmp_path / "run"), "--bundle", str(tmp_path / "heads.pt")],
+            capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        return res.stdout
+
+    assert "resumed" not in train(0.01)
+    first = load_heads(tmp_path / "heads.pt").meta
+    assert first["descriptor_steps"] > 0 and first["objectness_steps"] > 0
+    assert "resumed" in train(0.03)  # the descriptor stage is done: only objectness goes on
+    second = load_heads(tmp_path / "heads.pt")
+    assert second.tuned is not None and second.meta["tuned"]
+    assert second.meta["descriptor_steps"] == first["descriptor_steps"]
+    assert second.meta["objectness_steps"] > first["objectness_steps"]

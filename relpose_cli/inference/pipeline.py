@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -108,19 +109,24 @@ def build_scorer(
     return ModelScorer(model, feats, table, votes)
 
 
-def dense_votes_for(images: Tensor, intrinsics: np.ndarray) -> DenseVotes:
-    """The dense-vote term of crops (N, 3, S, S) with crop intrinsics (N, 3, 3)."""
-    heads, backbone = dense_models()
+def dense_votes_for(images: Tensor, intrinsics: np.ndarray, heads: Path | None = None,
+                    **options) -> DenseVotes:
+    """The dense-vote term of crops (N, 3, S, S) with crop intrinsics (N, 3, 3), from the heads
+    bundle `heads` (default the bundled one); options go to `build_votes` (weight, confidence,
+    max_matches)."""
+    heads, backbone = dense_models(heads)
     desc, obj = describe(heads, backbone, images)
-    return build_votes(desc, obj, intrinsics, images.shape[-1])
+    return build_votes(desc, obj, intrinsics, images.shape[-1], **options)
 
 
-@functools.lru_cache(maxsize=1)
-def dense_models():
-    """The bundled dense heads and the ImageNet backbone their hypercolumns come from."""
+@functools.lru_cache(maxsize=2)
+def dense_models(path: Path | None = None):
+    """The dense heads of a bundle (default the bundled one) and the ImageNet backbone their
+    hypercolumns come from."""
     from relpose_cli.model.backbone import EfficientNetLite0
 
-    return load_heads(), EfficientNetLite0(pretrained=True).eval()
+    heads = load_heads() if path is None else load_heads(path)
+    return heads, EfficientNetLite0(pretrained=True).eval()
 
 
 def estimate_rotations(

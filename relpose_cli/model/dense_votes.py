@@ -18,6 +18,7 @@ term turns such matches into an energy the solvers add to the model's.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,20 +29,34 @@ from torch import Tensor, nn
 
 from relpose_cli.data.images import CROP_SCALE
 from relpose_cli.errors import RelposeError
-from relpose_cli.model.descriptors import STRIDE, TAP_CHANNELS, DescriptorHead, hypercolumn
+from relpose_cli.model.descriptors import (
+    STRIDE,
+    TAP_CHANNELS,
+    TAPS,
+    DescriptorHead,
+    stack_taps,
+    taps,
+)
 
 BUNDLED_HEADS = Path(__file__).resolve().parents[1] / "weights" / "dense-lite0-synthetic.pt"
 FORMAT = "relpose.dense_heads/1"
 WEIGHT = 0.1  # nats per unit of log likelihood, chosen on validation joint solves
 TAU = 4.0  # px spread of a match around its segment (160-px crops)
 OUTLIER = 0.5  # prior share of wrong matches
+SHARPNESS = 20.0  # inverse temperature of the dual softmax that scores a match
+CONFIDENCE = 0.01  # a match of dual-softmax score c is an inlier a priori with c / (c + CONFIDENCE)
 MAX_ELEMENTS = 1 << 22  # (pair, rotation, match) elements per batch: bounds memory
 
 
 class DenseHeads(nn.Module):
-    """The descriptor head and the objectness head on the same hypercolumn."""
+    """The descriptor head and the objectness head on the ImageNet hypercolumn.
 
-    def __init__(self) -> None:
+    With `tuned`, the descriptor's hypercolumn takes its middle (stride-16) map from its own copy
+    of the backbone blocks between the first two taps, fine-tuned for matching; the objectness
+    head and the other two maps stay ImageNet's.
+    """
+
+    def __init__(self, tuned: bool = False) -> None:
         super().__init__()
         self.descriptor = DescriptorHead()
         self.objectness = nn.Sequential(
@@ -49,6 +64,23 @@ class DenseHeads(nn.Module):
             nn.Conv2d(64, 64, 3, padding=1), nn.GELU(),
             nn.Conv2d(64, 1, 1),
         )
+        self.tuned = tuned_blocks() if tuned else None
+
+    def descriptors(self, maps: list[Tensor]) -> Tensor:
+        """Unit descriptors (B, d, h, w) from the ImageNet taps (see `descriptors.taps`)."""
+        if self.tuned is not None:
+            maps = [maps[0], self.tuned(maps[0]), maps[2]]
+        return self.descriptor(stack_taps(maps))
+
+
+def tuned_blocks(backbone=None) -> nn.Sequential:
+    """The blocks after the first tap up to the second one's, of `backbone` (default: an
+    untrained EfficientNet-Lite0 of the same shape, for loading weights into)."""
+    if backbone is None:
+        from relpose_cli.model.backbone import EfficientNetLite0
+
+        backbone = EfficientNetLite0(pretrained=False)
+    return nn.Sequential(*copy.deepcopy(list(backbone.blocks[TAPS[0] + 1 : TAPS[1] + 1])))
 
 
 def object_cells(on_object: np.ndarray, cells: int) -> np.ndarray:
@@ -73,8 +105,9 @@ def load_heads(path: Path = BUNDLED_HEADS) -> DenseHeads:
         data = torch.load(path, map_location="cpu", weights_only=True)
         if data.get("format") != FORMAT:
             raise RelposeError(f"{path} is not a dense-heads file (format {data.get('format')!r})")
-        heads = DenseHeads()
-        heads.load_state_dict({k: v.float() for k, v in data["state_dict"].items()})
+        state = {k: v.float() for k, v in data["state_dict"].items()}
+        heads = DenseHeads(tuned=any(k.startswith("tuned.") for k in state))
+        heads.load_state_dict(state)
     except RelposeError:
         raise
     except Exception as e:  # noqa: BLE001  (pickle, zip and key errors all mean "corrupt")
@@ -95,18 +128,29 @@ def photo_crop_intrinsics(focal: float, box, width: int, height: int, size: int)
 
 def mutual_matches(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     """Indices (K,) x2 of mutual nearest neighbours between unit descriptors a (d, n), b (d, m)."""
+    s, d, _ = scored_matches(a, b)
+    return s, d
+
+
+def scored_matches(a: Tensor, b: Tensor, sharpness: float = SHARPNESS
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+    """Mutual nearest neighbours (K,) x2 of unit descriptors a (d, n), b (d, m), and each one's
+    dual-softmax score (K,): softmax over b's cells times softmax over a's, of sharpness x
+    cosine."""
     if a.shape[1] == 0 or b.shape[1] == 0:
         empty = torch.zeros(0, dtype=torch.long)
-        return empty, empty
+        return empty, empty, torch.zeros(0)
     sim = a.T @ b
     fwd, bwd = sim.argmax(1), sim.argmax(0)
-    keep = bwd[fwd] == torch.arange(len(fwd))
-    return torch.nonzero(keep)[:, 0], fwd[keep]
+    keep = torch.nonzero(bwd[fwd] == torch.arange(len(fwd)))[:, 0]
+    dual = torch.softmax(sharpness * sim, 1) * torch.softmax(sharpness * sim, 0)
+    return keep, fwd[keep], dual[keep, fwd[keep]]
 
 
 @dataclass
 class DenseVotes:
-    """Matches of every ordered pair, padded: src/dst pixels (N, N, K, 2), valid (N, N, K)."""
+    """Matches of every ordered pair, padded: src/dst pixels (N, N, K, 2), valid (N, N, K), and
+    optionally each match's prior inlier probability (N, N, K) in place of 1 - OUTLIER."""
 
     src: Tensor
     dst: Tensor
@@ -115,6 +159,7 @@ class DenseVotes:
     size: int
     weight: float = WEIGHT
     tau: float = TAU
+    inlier_prior: Tensor | None = None
     near: Tensor = field(init=False, repr=False)
     far: Tensor = field(init=False, repr=False)
 
@@ -161,7 +206,13 @@ class DenseVotes:
         inlier = torch.exp((eu * eu + ev * ev) * (-0.5 / tau**2)) / (
             root2pi * tau * (length2.sqrt() + root2pi * tau))
         area = math.pi * (self.size / (2 * CROP_SCALE)) ** 2
-        ll = torch.log(OUTLIER / area + (1 - OUTLIER) * inlier)
+        if self.inlier_prior is None:
+            odds = (1 - OUTLIER) / OUTLIER
+        else:
+            p = self.inlier_prior[ii, jj][:, None].clamp(max=0.999)
+            odds = p / (1 - p)
+        # relative to "every match an outlier", so a match of prior 0 (or padding) adds nothing
+        ll = torch.log1p(odds * area * inlier)
         return (ll * ok[:, None]).sum(-1)
 
     def __post_init__(self) -> None:
@@ -183,34 +234,45 @@ class DenseVotes:
 def describe(heads: DenseHeads, backbone, images: Tensor) -> tuple[Tensor, Tensor]:
     """Unit descriptors (N, d, n) and object-cell flags (N, n) of crops (N, 3, S, S)."""
     with torch.no_grad():
-        hc = hypercolumn(backbone, images)
-        desc = heads.descriptor(hc).flatten(2)
-        obj = (heads.objectness(hc)[:, 0] > 0).flatten(1)
+        maps = taps(backbone, images)
+        desc = heads.descriptors(maps).flatten(2)
+        obj = (heads.objectness(stack_taps(maps))[:, 0] > 0).flatten(1)
     return desc, obj
 
 
 def build_votes(desc: Tensor, obj: Tensor, K: np.ndarray | Tensor, size: int,
-                weight: float = WEIGHT) -> DenseVotes:
-    """Mutual matches among object cells for every ordered pair -> DenseVotes."""
+                weight: float = WEIGHT, confidence: float | None = None,
+                max_matches: int | None = None) -> DenseVotes:
+    """Mutual matches among object cells for every ordered pair -> DenseVotes.
+
+    confidence: each match's prior inlier probability is score / (score + confidence) of its
+    dual-softmax score (None: 1 - OUTLIER for all). max_matches: keep a pair's best-scored ones.
+    """
     n, cells = desc.shape[0], int(round(math.sqrt(desc.shape[-1])))
-    pairs: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
+    pairs: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]] = {}
     for i in range(n):
         for j in range(i + 1, n):
             ia, ib = torch.nonzero(obj[i])[:, 0], torch.nonzero(obj[j])[:, 0]
-            s, d = mutual_matches(desc[i][:, ia], desc[j][:, ib])
-            pairs[i, j] = (ia[s], ib[d])
-            pairs[j, i] = (ib[d], ia[s])
+            s, d, score = scored_matches(desc[i][:, ia], desc[j][:, ib])
+            if max_matches is not None and len(s) > max_matches:
+                best = score.topk(max_matches).indices
+                s, d, score = s[best], d[best], score[best]
+            pairs[i, j] = (ia[s], ib[d], score)
+            pairs[j, i] = (ib[d], ia[s], score)
     kmax = max((len(v[0]) for v in pairs.values()), default=0)
     src = torch.zeros(n, n, kmax, 2)
     dst = torch.zeros(n, n, kmax, 2)
     valid = torch.zeros(n, n, kmax, dtype=torch.bool)
-    for (i, j), (a, b) in pairs.items():
+    prior = torch.zeros(n, n, kmax)
+    for (i, j), (a, b, score) in pairs.items():
         k = len(a)
         src[i, j, :k] = cell_pixels(a, cells)
         dst[i, j, :k] = cell_pixels(b, cells)
         valid[i, j, :k] = True
+        if confidence is not None:
+            prior[i, j, :k] = score / (score + confidence)
     return DenseVotes(src, dst, valid, torch.as_tensor(np.asarray(K), dtype=torch.float32),
-                      size, weight)
+                      size, weight, inlier_prior=prior if confidence is not None else None)
 
 
 def cell_pixels(idx: Tensor, cells: int) -> Tensor:

@@ -19,17 +19,29 @@ TAP_CHANNELS = 40 + 112 + 320
 STRIDE = 8
 
 
-def hypercolumn(backbone, images: Tensor) -> Tensor:
-    """(B, 3, S, S) images -> (B, 472, S/8, S/8): the tapped maps upsampled to stride 8."""
+def taps(backbone, images: Tensor) -> list[Tensor]:
+    """(B, 3, S, S) images -> the maps after blocks TAPS (strides 8, 16, 32)."""
     x = backbone.stem(images)
     maps = []
     for k, block in enumerate(backbone.blocks):
         x = block(x)
         if k in TAPS:
             maps.append(x)
+        if k == TAPS[-1]:
+            break
+    return maps
+
+
+def stack_taps(maps: list[Tensor]) -> Tensor:
+    """The tapped maps, upsampled to the first one's size (stride 8) and stacked on channels."""
     size = maps[0].shape[-2:]
     return torch.cat([maps[0]] + [F.interpolate(m, size=size, mode="bilinear",
                                                 align_corners=False) for m in maps[1:]], 1)
+
+
+def hypercolumn(backbone, images: Tensor) -> Tensor:
+    """(B, 3, S, S) images -> (B, 472, S/8, S/8): the tapped maps upsampled to stride 8."""
+    return stack_taps(taps(backbone, images))
 
 
 class DescriptorHead(nn.Module):
