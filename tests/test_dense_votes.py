@@ -74,15 +74,24 @@ def test_votes_peak_at_the_true_rotation(angle):
     assert math.degrees(float(geodesic_distance(best, torch.from_numpy(R).float()))) < 12.0
 
 
-def test_outliers_do_not_move_the_peak():
-    R = Rotation.from_euler("y", 40.0, degrees=True).as_matrix()
-    p_i, p_j = sphere_matches(R, n=60)
-    rng = np.random.default_rng(1)
-    junk_i, junk_j = rng.uniform(20, 140, (40, 2)), rng.uniform(20, 140, (40, 2))
-    votes = one_pair(np.concatenate([p_i, junk_i]), np.concatenate([p_j, junk_j]))
+def with_junk(R: np.ndarray, n: int, junk: int, seed: int) -> DenseVotes:
+    """One pair's votes: n true sphere matches under R, then `junk` random ones."""
+    p_i, p_j = sphere_matches(R, n=n)
+    rng = np.random.default_rng(seed)
+    junk_i, junk_j = rng.uniform(20, 140, (junk, 2)), rng.uniform(20, 140, (junk, 2))
+    return one_pair(np.concatenate([p_i, junk_i]), np.concatenate([p_j, junk_j]))
+
+
+def peak_error(votes: DenseVotes, R: np.ndarray) -> float:
+    """Degrees between R and the best of the 36,864 level-3 rotations under the votes."""
     grid = healpix_grid(3)
     best = grid[int(votes.terms(torch.tensor([0]), torch.tensor([1]), grid)[0].argmax())]
-    assert math.degrees(float(geodesic_distance(best, torch.from_numpy(R).float()))) < 15.0
+    return math.degrees(float(geodesic_distance(best, torch.from_numpy(R).float())))
+
+
+def test_outliers_do_not_move_the_peak():
+    R = Rotation.from_euler("y", 40.0, degrees=True).as_matrix()
+    assert peak_error(with_junk(R, 60, 40, seed=1), R) < 15.0
 
 
 def test_per_pair_rotations_equal_shared_ones_and_blur_widens():
@@ -99,23 +108,17 @@ def test_per_pair_rotations_equal_shared_ones_and_blur_widens():
 
 def test_inlier_priors_weigh_each_match():
     R = Rotation.from_euler("y", 40.0, degrees=True).as_matrix()
-    p_i, p_j = sphere_matches(R, n=40)
-    rng = np.random.default_rng(2)
-    junk_i, junk_j = rng.uniform(20, 140, (60, 2)), rng.uniform(20, 140, (60, 2))
-    votes = one_pair(np.concatenate([p_i, junk_i]), np.concatenate([p_j, junk_j]))
-    grid = healpix_grid(3)
-    ii, jj = torch.tensor([0]), torch.tensor([1])
+    votes = with_junk(R, 40, 60, seed=2)
 
     def error(prior: torch.Tensor) -> float:
         votes.inlier_prior = prior[None, None].expand(2, 2, -1)
-        best = grid[int(votes.terms(ii, jj, grid)[0].argmax())]
-        return math.degrees(float(geodesic_distance(best, torch.from_numpy(R).float())))
+        return peak_error(votes, R)
 
     good, bad = torch.full((40,), 0.9), torch.full((60,), 0.9)
     assert error(torch.cat([good, bad * 0.01])) < 15.0  # the junk barely votes
     assert error(torch.cat([good * 0.01, bad])) > 20.0  # the junk outvotes the true matches
     votes.inlier_prior = torch.zeros(2, 2, 100)
-    assert torch.all(votes.terms(ii, jj, grid) == 0)  # prior 0: no vote at all
+    assert torch.all(votes.terms(torch.tensor([0]), torch.tensor([1]), healpix_grid(1)) == 0)
 
 
 def test_confident_matches_and_the_cap():

@@ -44,7 +44,6 @@ WEIGHT = 0.1  # nats per unit of log likelihood, chosen on validation joint solv
 TAU = 4.0  # px spread of a match around its segment (160-px crops)
 OUTLIER = 0.5  # prior share of wrong matches
 SHARPNESS = 20.0  # inverse temperature of the dual softmax that scores a match
-CONFIDENCE = 0.01  # a match of dual-softmax score c is an inlier a priori with c / (c + CONFIDENCE)
 MAX_ELEMENTS = 1 << 22  # (pair, rotation, match) elements per batch: bounds memory
 
 
