@@ -182,21 +182,27 @@ class DenseVotes:
         return self.weight * out
 
     def _loglik(self, ii: Tensor, jj: Tensor, R: Tensor, tau: float) -> Tensor:
-        P, kmax = len(ii), self.src.shape[2]
-        K_j, ok = self.K[jj], self.valid[ii, jj]  # (P, 3, 3), (P, K)
+        """Summed log likelihood (P, Q) of the pairs' matches, computed on the real matches
+        only (M of them, not P x the padded count) and added up per pair."""
+        P, Q = len(ii), R.shape[-3]
+        p_idx, k_idx = torch.nonzero(self.valid[ii, jj], as_tuple=True)  # (M,) each
+        out = torch.zeros(P, Q, dtype=torch.float32)
+        if len(p_idx) == 0:
+            return out
+        pi, pj = ii[p_idx], jj[p_idx]
+        K_j = self.K[pj]  # (M, 3, 3)
+        fx, fy, cx, cy = (K_j[:, r, c, None] for r, c in ((0, 0), (1, 1), (0, 2), (1, 2)))
         ends = []
-        for X in (self.near[ii, jj], self.far[ii, jj]):  # (P, K, 3)
-            if R.ndim == 3:  # one GEMM: (Q·3, 3) @ (3, P·K)
-                Y = (R.reshape(-1, 3) @ X.reshape(-1, 3).T).reshape(-1, 3, P, kmax)
-                Y = Y.permute(2, 0, 1, 3)  # (P, Q, 3, K)
-            else:
-                Y = (R.reshape(P, -1, 3) @ X.transpose(1, 2)).reshape(P, -1, 3, kmax)
-            z = (Y[:, :, 2] + 1).clamp(min=1e-6)  # + t: the centre at unit depth
-            fx, fy = K_j[:, 0, 0, None, None], K_j[:, 1, 1, None, None]
-            cx, cy = K_j[:, 0, 2, None, None], K_j[:, 1, 2, None, None]
-            ends.append((fx * Y[:, :, 0] / z + cx, fy * Y[:, :, 1] / z + cy))  # (P, Q, K) x2
+        for X in (self.near[pi, pj, k_idx], self.far[pi, pj, k_idx]):  # (M, 3)
+            if R.ndim == 3:  # one GEMM: (M, 3) @ (3, Q·3)
+                Y = (X @ R.reshape(-1, 3).T).reshape(-1, Q, 3)
+            else:  # each match under its own pair's Q rotations
+                Y = torch.einsum("mqab,mb->mqa", R[p_idx], X)
+            z = (Y[..., 2] + 1).clamp(min=1e-6)  # + t: the centre at unit depth
+            ends.append((fx * Y[..., 0] / z + cx, fy * Y[..., 1] / z + cy))  # (M, Q) x2
         (au, av), (bu, bv) = ends
-        qu, qv = self.dst[ii, jj, :, 0][:, None], self.dst[ii, jj, :, 1][:, None]
+        q = self.dst[pi, pj, k_idx]
+        qu, qv = q[:, :1], q[:, 1:]
         du, dv = bu - au, bv - av
         length2 = du * du + dv * dv
         along = (((qu - au) * du + (qv - av) * dv) / length2.clamp(min=1e-9)).clamp(0, 1)
@@ -208,11 +214,10 @@ class DenseVotes:
         if self.inlier_prior is None:
             odds = (1 - OUTLIER) / OUTLIER
         else:
-            p = self.inlier_prior[ii, jj][:, None].clamp(max=0.999)
+            p = self.inlier_prior[pi, pj, k_idx][:, None].clamp(max=0.999)
             odds = p / (1 - p)
-        # relative to "every match an outlier", so a match of prior 0 (or padding) adds nothing
-        ll = torch.log1p(odds * area * inlier)
-        return (ll * ok[:, None]).sum(-1)
+        # relative to "every match an outlier", so a match of prior 0 adds nothing
+        return out.index_add_(0, p_idx, torch.log1p(odds * area * inlier))
 
     def __post_init__(self) -> None:
         """The two ends of each match's ray inside the object's sphere, in camera i's frame
