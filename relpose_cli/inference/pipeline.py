@@ -49,7 +49,13 @@ from relpose_cli.inference.solvers.base import (
     regauge,
 )
 from relpose_cli.log import logger
-from relpose_cli.model.dense_votes import DenseVotes, build_votes, describe, load_heads
+from relpose_cli.model.dense_votes import (
+    BUNDLED_HEADS,
+    DenseVotes,
+    build_votes,
+    describe,
+    load_heads,
+)
 
 FAST_TABLE = {"level": 3, "coarse_level": 1, "top_cells": 32}
 FAITHFUL_TABLE = {"level": 3, "coarse_level": None, "top_cells": 0}
@@ -125,8 +131,7 @@ def dense_models(path: Path | None = None):
     hypercolumns come from."""
     from relpose_cli.model.backbone import EfficientNetLite0
 
-    heads = load_heads() if path is None else load_heads(path)
-    return heads, EfficientNetLite0(pretrained=True).eval()
+    return load_heads(path or BUNDLED_HEADS), EfficientNetLite0(pretrained=True).eval()
 
 
 def estimate_rotations(

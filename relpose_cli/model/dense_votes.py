@@ -127,23 +127,23 @@ def photo_crop_intrinsics(focal: float, box, width: int, height: int, size: int)
 
 def mutual_matches(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     """Indices (K,) x2 of mutual nearest neighbours between unit descriptors a (d, n), b (d, m)."""
-    s, d, _ = scored_matches(a, b)
-    return s, d
-
-
-def scored_matches(a: Tensor, b: Tensor, sharpness: float = SHARPNESS
-                   ) -> tuple[Tensor, Tensor, Tensor]:
-    """Mutual nearest neighbours (K,) x2 of unit descriptors a (d, n), b (d, m), and each one's
-    dual-softmax score (K,): softmax over b's cells times softmax over a's, of sharpness x
-    cosine."""
     if a.shape[1] == 0 or b.shape[1] == 0:
         empty = torch.zeros(0, dtype=torch.long)
-        return empty, empty, torch.zeros(0)
+        return empty, empty
     sim = a.T @ b
     fwd, bwd = sim.argmax(1), sim.argmax(0)
-    keep = torch.nonzero(bwd[fwd] == torch.arange(len(fwd)))[:, 0]
-    dual = torch.softmax(sharpness * sim, 1) * torch.softmax(sharpness * sim, 0)
-    return keep, fwd[keep], dual[keep, fwd[keep]]
+    keep = bwd[fwd] == torch.arange(len(fwd))
+    return torch.nonzero(keep)[:, 0], fwd[keep]
+
+
+def dual_softmax_scores(a: Tensor, b: Tensor, src: Tensor, dst: Tensor,
+                        sharpness: float = SHARPNESS) -> Tensor:
+    """Scores (K,) of matches src -> dst between unit descriptors a (d, n), b (d, m): softmax
+    over b's cells times softmax over a's, of sharpness x cosine."""
+    if len(src) == 0:
+        return torch.zeros(0)
+    sim = sharpness * (a.T @ b)
+    return torch.softmax(sim, 1)[src, dst] * torch.softmax(sim, 0)[src, dst]
 
 
 @dataclass
@@ -253,11 +253,14 @@ def build_votes(desc: Tensor, obj: Tensor, K: np.ndarray | Tensor, size: int,
     dual-softmax score (None: 1 - OUTLIER for all). max_matches: keep a pair's best-scored ones.
     """
     n, cells = desc.shape[0], int(round(math.sqrt(desc.shape[-1])))
-    pairs: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]] = {}
+    scored = confidence is not None or max_matches is not None
+    pairs: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor | None]] = {}
     for i in range(n):
         for j in range(i + 1, n):
             ia, ib = torch.nonzero(obj[i])[:, 0], torch.nonzero(obj[j])[:, 0]
-            s, d, score = scored_matches(desc[i][:, ia], desc[j][:, ib])
+            a, b = desc[i][:, ia], desc[j][:, ib]
+            s, d = mutual_matches(a, b)
+            score = dual_softmax_scores(a, b, s, d) if scored else None
             if max_matches is not None and len(s) > max_matches:
                 best = score.topk(max_matches).indices
                 s, d, score = s[best], d[best], score[best]
@@ -267,16 +270,16 @@ def build_votes(desc: Tensor, obj: Tensor, K: np.ndarray | Tensor, size: int,
     src = torch.zeros(n, n, kmax, 2)
     dst = torch.zeros(n, n, kmax, 2)
     valid = torch.zeros(n, n, kmax, dtype=torch.bool)
-    prior = torch.zeros(n, n, kmax)
+    prior = torch.zeros(n, n, kmax) if confidence is not None else None
     for (i, j), (a, b, score) in pairs.items():
         k = len(a)
         src[i, j, :k] = cell_pixels(a, cells)
         dst[i, j, :k] = cell_pixels(b, cells)
         valid[i, j, :k] = True
-        if confidence is not None:
+        if prior is not None:
             prior[i, j, :k] = score / (score + confidence)
     return DenseVotes(src, dst, valid, torch.as_tensor(np.asarray(K), dtype=torch.float32),
-                      size, weight, inlier_prior=prior if confidence is not None else None)
+                      size, weight, inlier_prior=prior)
 
 
 def cell_pixels(idx: Tensor, cells: int) -> Tensor:
