@@ -49,6 +49,19 @@ def load_sequences(cache: Path) -> list[tuple[np.ndarray, list, np.ndarray]]:
     return out
 
 
+def print_band_table(errors: dict[str, list], baselines: list) -> None:
+    """The pairwise top-1 table: Acc@15 / Acc@30 and Acc@30 by baseline band, a row per energy."""
+    b = torch.tensor(baselines)
+    counts = [int(m.sum()) for m in (b < 45, (b >= 45) & (b < 90), b >= 90)]
+    print(f"Pairwise top-1, level-2 grid, {len(b)} pairs ({counts[0]} / {counts[1]} / "
+          f"{counts[2]} by band):\n")
+    print("| energy | Acc@15 | Acc@30 | Acc@30 0–45° | 45–90° | 90–180° |")
+    print("|---|---|---|---|---|---|")
+    for name, e in errors.items():
+        row = accuracy_row(torch.tensor(e), b)
+        print(f"| {name} | " + " | ".join(f"{v:.3f}" for v in row) + " |", flush=True)
+
+
 def objectness_iou(seqs: list, picks: np.ndarray) -> list[float]:
     """IoU of the objectness head's cells with the cells on the object, per crop."""
     heads, backbone = dense_models()
@@ -144,15 +157,7 @@ def main() -> None:
           f"{os.cpu_count()} CPUs\n")
     if args.pairs:
         errors = pairwise(model, seqs, args.pairs, rng, rows)
-        b = torch.tensor(errors.pop("baseline"))
-        counts = [int(m.sum()) for m in (b < 45, (b >= 45) & (b < 90), b >= 90)]
-        print(f"Pairwise top-1, level-2 grid, {args.pairs} pairs ({counts[0]} / {counts[1]} / "
-              f"{counts[2]} by band):\n")
-        print("| energy | Acc@15 | Acc@30 | Acc@30 0–45° | 45–90° | 90–180° |")
-        print("|---|---|---|---|---|---|")
-        for name, e in errors.items():
-            row = accuracy_row(torch.tensor(e), b)
-            print(f"| {name} | " + " | ".join(f"{v:.3f}" for v in row) + " |", flush=True)
+        print_band_table(errors, errors.pop("baseline"))
     if args.sequences:
         picks = rng.choice(len(seqs), min(args.sequences, len(seqs)), replace=False)
         views = len(seqs[0][0])

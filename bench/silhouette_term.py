@@ -32,10 +32,10 @@ import torch
 from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from dense_votes import load_sequences  # noqa: E402
+from dense_votes import load_sequences, print_band_table  # noqa: E402
 
 from relpose_cli.data.images import to_tensor  # noqa: E402
-from relpose_cli.eval.metrics import accuracy_row, relative_rotation_errors  # noqa: E402
+from relpose_cli.eval.metrics import relative_rotation_errors  # noqa: E402
 from relpose_cli.geometry.rotations import rotation_angle  # noqa: E402
 from relpose_cli.geometry.so3_grid import healpix_grid  # noqa: E402
 from relpose_cli.inference.pipeline import dense_votes_for, estimate_rotations  # noqa: E402
@@ -136,19 +136,12 @@ def pairwise(model, seqs, args, rng) -> None:
                                                                      @ R_true.T))))
         base.append(math.degrees(float(rotation_angle(R_true))))
         truth.append(float(SilhouetteTerm(on[[i, j]], K).residual(0, 1, R_true[None])[0]))
-    b = torch.tensor(base)
-    counts = [int(m.sum()) for m in (b < 45, (b >= 45) & (b < 90), b >= 90)]
-    print(f"Pairwise top-1, level-2 grid, {args.pairs} pairs ({counts[0]} / {counts[1]} / "
-          f"{counts[2]} by band):\n")
-    print("| energy | Acc@15 | Acc@30 | Acc@30 0–45° | 45–90° | 90–180° |")
-    print("|---|---|---|---|---|---|")
-    for row, e in errors.items():
-        print(f"| {row} | " + " | ".join(f"{v:.3f}" for v in accuracy_row(torch.tensor(e), b))
-              + " |", flush=True)
+    print_band_table(errors, base)
+    b = np.asarray(base)
     t = np.asarray(truth)
     print(f"\nThe true rotation's residual |d_min| + |d_max| (rad): median "
           f"{np.median(t):.4f}, 90th percentile {np.percentile(t, 90):.4f}; beyond 150°: median "
-          f"{np.median(t[b.numpy() >= 150]):.4f}\n")
+          f"{np.median(t[b >= 150]):.4f}\n")
 
 
 def joint(model, seqs, args, rng) -> None:
