@@ -140,4 +140,6 @@ def test_bad_inputs_fail_cleanly(tmp_path, weights, monkeypatch):
     res = runner.invoke(app, ["solve", str(root), "--out", str(out), "--weights",
                               str(tmp_path / "missing.pt")])
     assert res.exit_code == 2 and "checkpoint not found" in res.output
-    assert started == []  # caught before the reconstruction starts
+    res = runner.invoke(app, ["solve", str(root), "--out", str(out), "--weights", str(bad)])
+    assert res.exit_code == 2 and "not a valid PyTorch file" in res.output
+    assert started == []  # both caught before the reconstruction starts

@@ -82,6 +82,18 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar):
     return recon
 
 
+def _check_checkpoint_file(path: Path) -> None:
+    """Fail now, without torch, on a checkpoint that is missing or that no PyTorch file can be:
+    torch.save writes a zip archive, older PyTorch a pickle (first byte 0x80)."""
+    if not path.is_file():
+        raise RelposeError(f"checkpoint not found: {path}")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not (head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"):
+        raise RelposeError(f"cannot read checkpoint {path}: not a valid PyTorch file "
+                           "(neither a zip archive nor a pickle)")
+
+
 class _Beside:
     """`work()` started in a daemon thread now, its value (or its exception) at `result()`.
     OpenCV and pycolmap release the GIL, so the reconstruction shares the cores with the torch
@@ -273,8 +285,8 @@ def command(
     _check_parent(colmap, "COLMAP folder")
     if colmap is not None and colmap.exists() and not colmap.is_dir():
         raise RelposeError(f"--colmap {colmap} exists and is not a folder")
-    if weights is not None and geometry != "only" and not weights.is_file():
-        raise RelposeError(f"checkpoint not found: {weights}")  # before the geometry starts
+    if weights is not None and geometry != "only":
+        _check_checkpoint_file(weights)  # before the geometry starts
     old = read_cameras(register) if register is not None else None
     photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks, box=box)
     prior, focal_source = known_focal(photo_set, focal)
