@@ -126,16 +126,18 @@ def pairwise(model, seqs, args, rng) -> None:
         i, j = (int(v) for v in rng.choice(len(images), 2, replace=False))
         x, K = to_tensor([images[i], images[j]]), np.stack([cams[i].K, cams[j].K])
         R_true = torch.from_numpy(cams[j].R @ cams[i].R.T).float()
+        sil = SilhouetteTerm(on[[i, j]], K, args.weight, args.sigma)
         with torch.no_grad():
             feats = model.encode(x)
             e0 = model.energies(feats[:1], feats[1:], grid)[0]
-            for row in ROWS:
-                term = energy_term(row, x, K, on[[i, j]], args)
-                e = e0 if term is None else e0 + term.terms(ii, jj, grid)[0]
-                errors[row].append(math.degrees(float(rotation_angle(grid[int(e.argmax())]
-                                                                     @ R_true.T))))
+            ev = dense_votes_for(x, K).terms(ii, jj, grid)[0]
+            es = sil.terms(ii, jj, grid)[0]
+        for row, (votes, silhouettes) in ROWS.items():
+            e = e0 + (ev if votes else 0) + (es if silhouettes else 0)
+            errors[row].append(math.degrees(float(rotation_angle(grid[int(e.argmax())]
+                                                                 @ R_true.T))))
         base.append(math.degrees(float(rotation_angle(R_true))))
-        truth.append(float(SilhouetteTerm(on[[i, j]], K).residual(0, 1, R_true[None])[0]))
+        truth.append(float(sil.residual(0, 1, R_true[None])[0]))
     print_band_table(errors, base)
     b = np.asarray(base)
     t = np.asarray(truth)
