@@ -433,3 +433,66 @@ def test_solve_cli_default_geometry_runs_pycolmap(tmp_path):
                               "--weights", str(weights), "--geometry", "only",
                               "--register", str(out)])
     assert bad.exit_code == 2 and "cannot be combined" in bad.output
+
+
+def _exif_model(model: str) -> bytes:
+    ex = Image.Exif()
+    ex[0x010F], ex[0x0110] = model.split()
+    return ex.tobytes()
+
+
+def test_heic_photos_from_two_phones_get_a_camera_each(turntable, tmp_path, monkeypatch):
+    """HEIC, which COLMAP cannot read, reaches it as copies; photos of two phones (EXIF model)
+    get two cameras, and the views still register as accurately."""
+    import pycolmap
+
+    from relpose_cli.data.images import camera_model, heif_available
+
+    paths, truth = turntable
+    photos = []
+    for k, p in enumerate(paths):
+        suffix = ".heic" if k % 2 and heif_available() else ".jpg"
+        photos.append(tmp_path / f"{k}{suffix}")
+        Image.open(p).save(photos[-1], quality=95,
+                           exif=_exif_model("Apple iPhone" if k < 4 else "Google Pixel"))
+    models = [camera_model(p) for p in photos]
+    assert models == ["Apple iPhone"] * 4 + ["Google Pixel"] * 4
+    seen = {}
+    real = pycolmap.match_exhaustive
+
+    def spy(database, **kwargs):
+        db = pycolmap.Database.open(database)
+        seen["cameras"] = {im.name: im.camera_id for im in db.read_all_images()}
+        db.close()
+        return real(database, **kwargs)
+
+    monkeypatch.setattr(pycolmap, "match_exhaustive", spy)
+    rec = reconstruct(photos, [(384, 384)] * 8, models=models)
+    cams = seen["cameras"]
+    assert len(set(cams.values())) == 2
+    assert len({cams[n] for n in cams if n.startswith("cam00/")}) == 1
+    assert len(rec.rotations) >= 5 and max(_relative_errors(rec.rotations, truth)) < 3.0
+    assert rec.focal is None  # two cameras: no shared focal
+    assert all(f == pytest.approx(420, rel=0.15) for f in rec.focals.values())
+
+
+def test_large_photos_reach_colmap_as_smaller_copies_in_photo_pixels(turntable, monkeypatch):
+    """Photos above LARGE_SIDE are handed over at the SIFT size: the cameras, the focal and the
+    kept model's 2D points come back in the photos' own pixels."""
+    from relpose_cli.data import images
+    from relpose_cli.inference import colmap_engine
+
+    monkeypatch.setattr(images, "LARGE_SIDE", 300)
+    monkeypatch.setattr(colmap_engine, "MAX_IMAGE_SIZE", 320)
+    paths, truth = turntable
+    rec = reconstruct(paths, [(384, 384)] * len(paths))
+    assert len(rec.rotations) >= 5 and max(_relative_errors(rec.rotations, truth)) < 3.0
+    # 396 px on the 320-px copies themselves (the small views pin the focal less well than
+    # the full ones, 429 px): x 1.2 back in photo pixels
+    assert rec.focal == pytest.approx(420, rel=0.2)
+    sparse = rec.sparse
+    assert sparse.images[0].camera[3][0] == pytest.approx(rec.focal)
+    assert all(im.camera[1:3] == (384, 384) for im in sparse.images)
+    assert sparse.images[0].camera[3][1] == pytest.approx(192)  # principal point, photo pixels
+    xy = np.concatenate([im.xy for im in sparse.images])
+    assert xy.max() > 320 and xy.min() >= 0 and xy.max() <= 384

@@ -114,7 +114,7 @@ def test_folder_errors(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "readme.md").write_text("x")
-    with pytest.raises(RelposeError, match="no JPEG/PNG"):
+    with pytest.raises(RelposeError, match="no images"):
         load_photo_set(empty)
     one = tmp_path / "one"
     one.mkdir()

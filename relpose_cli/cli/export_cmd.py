@@ -43,8 +43,42 @@ def _check_out(out: Path, to: str, force: bool) -> None:
         raise RelposeError(f"cannot write {out}: folder {out.parent} does not exist")
 
 
+def colmap_extras(cams: Cameras, source: Path | None, points: bool = True):
+    """(camera groups, points) for the COLMAP export of a cams.json `source`: its per-image
+    camera groups (None for a version-1 file), and, when the geometry's model is kept beside it
+    (`sparse_model.sparse_path`) and `points`, its tracks triangulated with the cameras whose
+    translation is the reconstruction's (`export.points.triangulate`); else None."""
+    from relpose_cli.export.json_io import read_image_fields
+    from relpose_cli.inference.sparse_model import read_sparse, sparse_path
+
+    if source is None or not source.is_file():
+        return None, None
+    fields = read_image_fields(source)
+    groups = [fields.get(n, {}).get("camera") for n in cams.names]
+    groups = groups if all(g is not None for g in groups) else None
+    folder = sparse_path(source)
+    if not points or not folder.is_dir():
+        return groups, None
+    from relpose_cli.export.points import triangulate
+
+    sparse = read_sparse(folder)
+    index = {n: k for k, n in enumerate(cams.names)}
+    for im in sparse.images:
+        k = index.get(im.name)
+        if k is None or (im.camera[1], im.camera[2]) != (cams.width[k], cams.height[k]):
+            raise RelposeError(f"the geometry's model {folder} does not belong to {source.name} "
+                               f"({im.name}); remove it or use --no-points")
+    posed = [index[n] for n, f in fields.items()
+             if n in index and f.get("translation") == "reconstruction"]
+    pts = triangulate(cams, sparse, posed)
+    logger.info("%d points from %s, triangulated with %d cameras", len(pts.points), folder,
+                len(posed))
+    return groups, pts
+
+
 def _write(cams: Cameras, to: str, out: Path, shared_camera: bool, binary: bool,
-           scale: float | None, images_root: Path | None, source: Path | None = None) -> Path:
+           scale: float | None, images_root: Path | None, source: Path | None = None,
+           points: bool = True) -> Path:
     if to == "json":
         from relpose_cli.export.json_io import write_cameras
 
@@ -52,7 +86,9 @@ def _write(cams: Cameras, to: str, out: Path, shared_camera: bool, binary: bool,
     if to == "colmap":
         from relpose_cli.export.colmap import write_colmap
 
-        return write_colmap(cams, out, shared_camera=shared_camera, binary=binary)
+        groups, pts = colmap_extras(cams, source, points)
+        return write_colmap(cams, out, shared_camera=shared_camera, binary=binary,
+                            groups=groups, points=pts)
     if to == "ply":
         from relpose_cli.export.ply import write_ply
 
@@ -118,6 +154,12 @@ def command(
         typer.Option("--scale", help="ply/plot/html: frustum depth in world units "
                                      "(default 0.25 x camera distance)."),
     ] = None,
+    points: Annotated[
+        bool, typer.Option("--points/--no-points",
+                           help="colmap: the 2D and 3D points of the photos' geometry, when "
+                                "`relpose solve` kept its model beside cams.json "
+                                "(<stem>.sparse/).")
+    ] = True,
     images_root: Annotated[
         Path | None,
         typer.Option("--images-root", help="nerfstudio: folder of the photos, file_path is made "
@@ -143,5 +185,5 @@ def command(
     cams = _read(source, kind)
     _check_out(out, to, force)
     path = _write(cams, to, out, shared_camera, binary, scale, images_root,
-                  source if kind == "json" else None)
+                  source if kind == "json" else None, points)
     console.print(f"wrote {to} ({len(cams)} cameras) to {path}", highlight=False)

@@ -1,7 +1,7 @@
 """A folder of photos of one object (+ optional boxes, masks, ground-truth cameras).
 
 Layouts understood (see `load_photo_set`):
-    DIR/*.jpg|*.jpeg|*.png                     images directly in the folder, or
+    DIR/*.jpg|*.png|*.heic|*.webp|*.tif|*.avif images directly in the folder (`image_suffixes`), or
     DIR/images/*.jpg ...                       the CO3D / RelPose++ / RayDiffusion layout;
     DIR/bboxes.json                            optional boxes (mapping or sorted list),
     DIR/masks/<stem>.png                       optional masks (box = pixels > 0.4 full scale),
@@ -27,22 +27,28 @@ from PIL import Image
 from relpose_cli.data.autobox import auto_boxes
 from relpose_cli.data.autobox import check_mode as check_box_mode
 from relpose_cli.data.images import (
+    CROP_OVERSAMPLE,
     CROP_SCALE,
+    LARGE_SIDE,
     Box,
     Crop,
+    camera_model,
     check_box,
+    cut_square,
     image_info,
+    image_suffixes,
     make_crop,
     mask_box,
     orient_box,
     read_image,
     read_mask,
+    read_reduced,
     square_box,
+    whole_image_box,
 )
 from relpose_cli.errors import RelposeError
 from relpose_cli.log import logger
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 BBOX_FILE = "bboxes.json"
 MASK_DIR = "masks"
 GT_FILE = "cameras_gt.json"
@@ -66,7 +72,8 @@ class PhotoSet:
     sizes[i] = (width, height) of the displayed photo; orientations[i] = its EXIF orientation;
     box_sources[i] = where boxes[i] came from: "bboxes", "masks", "auto" or "whole";
     mask_paths[i] = the object mask file of photo i when its box came from a mask (else None;
-    empty when no masks were read), kept so feature matching can stay on the object itself.
+    empty when no masks were read), kept so feature matching can stay on the object itself;
+    camera_models[i] = the EXIF "Make Model" of photo i ("" without one).
     """
 
     root: Path
@@ -78,6 +85,7 @@ class PhotoSet:
     orientations: list[int] = field(default_factory=list)
     box_sources: list[str] = field(default_factory=list)
     mask_paths: list[Path | None] = field(default_factory=list)
+    camera_models: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -94,10 +102,11 @@ def _image_folder(path: Path) -> Path:
 
 def _list_images(folder: Path) -> list[Path]:
     images, skipped = [], []
+    suffixes = image_suffixes()
     for p in sorted(folder.iterdir(), key=lambda q: q.name):
         if p.name.startswith(".") or not p.is_file():
             continue
-        (images if p.suffix.lower() in IMAGE_SUFFIXES else skipped).append(p)
+        (images if p.suffix.lower() in suffixes else skipped).append(p)
     if skipped:
         logger.info("ignoring %d non-image file(s) in %s: %s", len(skipped), folder,
                     ", ".join(p.name for p in skipped[:5]) + (" ..." if len(skipped) > 5 else ""))
@@ -322,7 +331,8 @@ def load_photo_set(
     folder = _image_folder(root)
     paths = _list_images(folder)
     if not paths:
-        raise RelposeError(f"no JPEG/PNG images in {folder}")
+        kinds = ", ".join(sorted({s.lstrip(".").upper() for s in image_suffixes()}))
+        raise RelposeError(f"no images ({kinds}) in {folder}")
     if len(paths) < min_images:
         raise RelposeError(f"need at least {min_images} images, found {len(paths)} in {folder}")
     lower = [p.name.lower() for p in paths]
@@ -366,18 +376,40 @@ def load_photo_set(
     gt_path = root / GT_FILE
     gt = read_gt(gt_path, names) if gt_path.is_file() else None
     return PhotoSet(root=root, paths=paths, names=names, boxes=boxes, gt=gt, sizes=sizes,
-                    orientations=orients, box_sources=sources, mask_paths=mask_paths)
+                    orientations=orients, box_sources=sources, mask_paths=mask_paths,
+                    camera_models=[camera_model(p) for p in paths])
 
 
 def load_crops(photo_set: PhotoSet, size: int, scale: float = CROP_SCALE) -> list[Crop]:
-    """Read every photo and cut its (size, size, 3) network crop (whole image without a box)."""
+    """Read every photo and cut its (size, size, 3) network crop (whole image without a box).
+
+    A JPEG whose long side exceeds LARGE_SIDE is decoded at reduced scale (draft mode), keeping
+    at least CROP_OVERSAMPLE x `size` pixels across its crop's square; others in full."""
     crops = []
     for k, (p, n) in enumerate(zip(photo_set.paths, photo_set.names, strict=True)):
-        img = read_image(p)
         box = photo_set.boxes[k] if photo_set.boxes is not None else None
+        w, h = photo_set.sizes[k] if photo_set.sizes else (0, 0)
+        if max(w, h) > LARGE_SIDE:
+            crops.append(_large_crop(p, n, (w, h), box, size, scale))
+            continue
+        img = read_image(p)
         crop, sq = make_crop(img, box, size, scale=scale, name=n)
         crops.append(Crop(name=n, image=crop, box=sq, width=img.shape[1], height=img.shape[0]))
     return crops
+
+
+def _large_crop(path: Path, name: str, size_wh: tuple[int, int], box: Box | None, size: int,
+                scale: float) -> Crop:
+    """`load_crops` of one large photo: its square in photo pixels, cut from the photo decoded
+    at the smallest JPEG scale that keeps CROP_OVERSAMPLE x `size` pixels across it."""
+    w, h = size_wh
+    sq = whole_image_box(w, h) if box is None else square_box(check_box(box, w, h, name), scale)
+    img, (fx, fy) = read_reduced(path, (w, h), CROP_OVERSAMPLE * size / (sq[2] - sq[0]))
+    if img.shape[1] == w and img.shape[0] == h:
+        crop, sq = make_crop(img, box, size, scale=scale, name=name)
+    else:
+        crop = cut_square(img, (sq[0] * fx, sq[1] * fy, sq[2] * fx, sq[3] * fy), size)
+    return Crop(name=name, image=crop, box=sq, width=w, height=h)
 
 
 def thumbnail(path: str | Path, max_side: int = 128) -> np.ndarray:

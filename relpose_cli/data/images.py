@@ -16,6 +16,7 @@ Conventions
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -58,20 +59,64 @@ class Crop:
 # Reading
 
 
+# Suffixes of the photos a folder is read for. HEIC / HEIF (the iPhone's default) through the
+# pillow-heif plugin, registered the first time such a file is opened; AVIF where the installed
+# Pillow decodes it.
+BASE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff")
+HEIF_SUFFIXES = (".heic", ".heif")
+AVIF_SUFFIXES = (".avif",)
+
+
+@functools.cache
+def heif_available() -> bool:
+    """Register pillow-heif's HEIC/HEIF opener with Pillow (once); False when it is missing."""
+    try:
+        import pillow_heif
+    except ImportError:
+        return False
+    pillow_heif.register_heif_opener()
+    return True
+
+
+@functools.cache
+def image_suffixes() -> tuple[str, ...]:
+    """The photo suffixes this installation reads (lower case, with the dot)."""
+    from PIL import features
+
+    out = BASE_SUFFIXES
+    if heif_available():
+        out += HEIF_SUFFIXES
+    if features.check("avif"):
+        out += AVIF_SUFFIXES
+    return out
+
+
+def _plugins_for(path: str | Path) -> None:
+    """Make sure Pillow can open `path`: the HEIF plugin for .heic / .heif files."""
+    if Path(path).suffix.lower() in HEIF_SUFFIXES:
+        heif_available()
+
+
 # What Pillow raises for a file that is not a readable image (truncated, corrupt, a bomb).
 UNREADABLE = (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError,
               ValueError)
 
 
-def _open(path: str | Path) -> Image.Image:
+def _open(path: str | Path, reduce: float | None = None) -> Image.Image:
+    """Open and decode a photo; `reduce` < 1: a JPEG is decoded at the smallest DCT scale
+    (1/2, 1/4, 1/8) that keeps at least that fraction of its size (Pillow's draft mode)."""
     path = Path(path)
     if not path.is_file():
         raise RelposeError(f"image not found: {path}")
+    _plugins_for(path)
     try:
         im = Image.open(path)
+        if reduce is not None and reduce < 1 and im.format == "JPEG":
+            w, h = im.size
+            im.draft(im.mode, (max(1, math.ceil(w * reduce)), max(1, math.ceil(h * reduce))))
         im.load()
     except UNREADABLE as e:
-        raise RelposeError(f"cannot read image {path}: not a readable JPEG/PNG ({e})") from None
+        raise RelposeError(f"cannot read image {path}: not a readable image ({e})") from None
     return im
 
 
@@ -107,6 +152,7 @@ def focal_from_exif(exif: Mapping[int, object] | None, width: int, height: int) 
 
 def exif_focal(path: str | Path, width: int, height: int) -> float | None:
     """Focal length in pixels of the displayed width x height photo from its EXIF, else None."""
+    _plugins_for(path)
     try:
         with Image.open(path) as im:
             exif = im.getexif()
@@ -117,15 +163,33 @@ def exif_focal(path: str | Path, width: int, height: int) -> float | None:
     return focal_from_exif(tags, width, height)
 
 
+EXIF_MAKE_TAG, EXIF_MODEL_TAG = 0x010F, 0x0110
+
+
+def camera_model(path: str | Path) -> str:
+    """The EXIF "Make Model" of the camera that took a photo ("" when it has none), so photos
+    from two phones get a camera each in the geometry."""
+    _plugins_for(path)
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif()
+            parts = [str(exif.get(tag, "")).strip("\x00 ") for tag in (EXIF_MAKE_TAG,
+                                                                        EXIF_MODEL_TAG)]
+    except Exception:  # unreadable or malformed EXIF: no model
+        return ""
+    return " ".join(p for p in parts if p)
+
+
 def image_info(path: str | Path) -> tuple[int, int, int]:
     """(displayed width, displayed height, EXIF orientation) from the header only (cheap)."""
     path = Path(path)
+    _plugins_for(path)
     try:
         with Image.open(path) as im:
             w, h = im.size
             orient = exif_orientation(im)
     except UNREADABLE as e:
-        raise RelposeError(f"cannot read image {path}: not a readable JPEG/PNG ({e})") from None
+        raise RelposeError(f"cannot read image {path}: not a readable image ({e})") from None
     if orient in (5, 6, 7, 8):
         w, h = h, w
     return w, h, orient
@@ -153,18 +217,35 @@ def _to_rgb8(im: Image.Image) -> np.ndarray:
     return np.asarray(im, dtype=np.uint8).copy()
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read a JPEG/PNG as displayed (EXIF orientation applied) -> (H, W, 3) uint8 RGB.
+def read_image(path: str | Path, reduce: float | None = None) -> np.ndarray:
+    """Read a photo (JPEG, PNG, WebP, TIFF, HEIC, AVIF) as displayed (EXIF orientation
+    applied) -> (H, W, 3) uint8 RGB.
 
     RGBA / LA / palette-with-transparency are composited on white; greyscale becomes RGB;
     16-bit images are scaled to 8 bits. Raises RelposeError naming the file if unreadable.
+    reduce: see `read_reduced` (the image may then be smaller than the photo).
     """
-    im = _open(path)
+    im = _open(path, reduce)
     try:
         im = ImageOps.exif_transpose(im)
     except Exception:  # a broken EXIF block: keep the stored orientation
         pass
     return _to_rgb8(im)
+
+
+# Photos whose long side exceeds LARGE_SIDE (above 12 MP) are decoded at the size each step
+# needs: JPEG draft mode for the crops (the crop's square keeps >= CROP_OVERSAMPLE x the network
+# size in pixels), copies at SIFT size for COLMAP. Photos up to it are decoded in full, as always.
+LARGE_SIDE = 4000
+CROP_OVERSAMPLE = 4
+
+
+def read_reduced(path: str | Path, size: tuple[int, int], reduce: float
+                 ) -> tuple[np.ndarray, tuple[float, float]]:
+    """`read_image` of a displayed `size` (W, H) photo decoded at reduced scale where it is a
+    JPEG (at least `reduce` of its size) -> (image, (fx, fy)): image pixels per photo pixel."""
+    img = read_image(path, reduce)
+    return img, (img.shape[1] / size[0], img.shape[0] / size[1])
 
 
 def read_mask(path: str | Path) -> np.ndarray:
@@ -300,12 +381,18 @@ def make_crop(
         sq = whole_image_box(w, h)
     else:
         sq = square_box(check_box(box, w, h, name), scale)
+    return cut_square(image, sq, size), sq
+
+
+def cut_square(image: np.ndarray, sq: Sequence[float], size: int) -> np.ndarray:
+    """The (size, size, 3) uint8 crop of the square `sq` (x1, y1, x2, y2, may pass the photo's
+    edges: black there) of an (H, W, 3) uint8 image, Pillow BICUBIC (antialiased)."""
     ix1, iy1 = math.floor(sq[0]), math.floor(sq[1])
     ix2, iy2 = math.ceil(sq[2]), math.ceil(sq[3])
     region = Image.fromarray(image).crop((ix1, iy1, ix2, iy2))  # black outside the photo
     sub = (sq[0] - ix1, sq[1] - iy1, sq[2] - ix1, sq[3] - iy1)
     out = region.resize((size, size), Image.Resampling.BICUBIC, box=sub, reducing_gap=3.0)
-    return np.asarray(out, dtype=np.uint8).copy(), sq
+    return np.asarray(out, dtype=np.uint8).copy()
 
 
 def to_tensor(crops: Sequence[np.ndarray]) -> Tensor:

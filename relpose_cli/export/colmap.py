@@ -1,8 +1,10 @@
 """COLMAP sparse-model export (text, or binary through pycolmap) and a text reader.
 
-Text model: `cameras.txt` (PINHOLE fx fy cx cy, one per image or one shared), `images.txt`
-(IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, scalar-first unit quaternion with QW >= 0, followed
-by an empty 2D-points line), empty `points3D.txt`. Ids are 1-based. COLMAP uses the same
+Text model: `cameras.txt` (PINHOLE fx fy cx cy, one per image, one per camera group of cams.json
+(size and phone), or one shared), `images.txt` (IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME,
+scalar-first unit quaternion with QW >= 0, followed by the image's 2D points, empty without the
+geometry's model), `points3D.txt` (empty without it; else `export.points.triangulate`'s points
+with colour, error and track). Ids are 1-based. COLMAP uses the same
 world-to-camera OpenCV convention as this package, so R and t are written unchanged.
 The model is written into a temporary folder beside the target and moved into place file by file,
 so an interrupted export never leaves a half-written model.
@@ -22,6 +24,7 @@ import numpy as np
 import torch
 
 from relpose_cli.errors import RelposeError
+from relpose_cli.export.points import Points, points3d_text
 from relpose_cli.geometry.cameras import Cameras
 from relpose_cli.geometry.rotations import matrix_to_quaternion, quaternion_to_matrix
 from relpose_cli.log import logger
@@ -48,24 +51,42 @@ def shared_camera_possible(cams: Cameras) -> bool:
     )
 
 
-def colmap_text(cams: Cameras, shared_camera: bool = False) -> dict[str, str]:
-    """The three text files as strings: {"cameras.txt": ..., "images.txt": ..., "points3D.txt"}."""
+def camera_ids(cams: Cameras, groups: list[int] | None) -> list[int]:
+    """1-based COLMAP camera id of each image: one per camera group (`groups`, cams.json's
+    per-image `camera`) whose images share size and focal, else one per image."""
+    if groups is None or len(groups) != len(cams):
+        return list(range(1, len(cams) + 1))
+    ids: dict[tuple, int] = {}
+    out = []
+    for k, g in enumerate(groups):
+        key = (g, int(cams.width[k]), int(cams.height[k]), float(cams.focal[k]))
+        out.append(ids.setdefault(key, len(ids) + 1))
+    return out
+
+
+def colmap_text(cams: Cameras, shared_camera: bool = False, groups: list[int] | None = None,
+                points: Points | None = None) -> dict[str, str]:
+    """The three text files as strings: {"cameras.txt": ..., "images.txt": ..., "points3D.txt"}.
+
+    groups: per-image camera group (one COLMAP camera each, `camera_ids`); points: the 2D points
+    of every image and the 3D points (`export.points.triangulate`)."""
     for name in cams.names:
         if any(ch.isspace() for ch in name):
             raise RelposeError(f"COLMAP cannot store image names with spaces: {name!r}; rename it")
     if shared_camera and not shared_camera_possible(cams):
         raise RelposeError("--shared-camera needs every image to have the same size and focal")
     n = len(cams)
-    cam_ids = [1] * n if shared_camera else list(range(1, n + 1))
+    cam_ids = [1] * n if shared_camera else camera_ids(cams, groups)
+    first = {cid: cam_ids.index(cid) for cid in sorted(set(cam_ids))}
     cam_lines = [
         "# Camera list with one line of data per camera:",
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
-        f"# Number of cameras: {1 if shared_camera else n}",
+        f"# Number of cameras: {len(first)}",
     ]
-    for i in range(1 if shared_camera else n):
+    for cid, i in first.items():
         f = cams.focal[i]
         cam_lines.append(
-            f"{i + 1} PINHOLE {int(cams.width[i])} {int(cams.height[i])} {_fmt(f)} {_fmt(f)} "
+            f"{cid} PINHOLE {int(cams.width[i])} {int(cams.height[i])} {_fmt(f)} {_fmt(f)} "
             f"{_fmt(cams.width[i] / 2.0)} {_fmt(cams.height[i] / 2.0)}"
         )
     q = _quaternions(cams.R)
@@ -73,14 +94,20 @@ def colmap_text(cams: Cameras, shared_camera: bool = False) -> dict[str, str]:
         "# Image list with two lines of data per image:",
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
         "#   POINTS2D[] as (X, Y, POINT3D_ID)",
-        f"# Number of images: {n}, mean observations per image: 0",
+        f"# Number of images: {n}",
     ]
     for i, name in enumerate(cams.names):
         vals = " ".join(_fmt(v) for v in (*q[i], *cams.t[i]))
         img_lines.append(f"{i + 1} {vals} {cam_ids[i]} {name}")
-        img_lines.append("")
-    pts = "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, " \
-          "ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n# Number of points: 0, mean track length: 0\n"
+        img_lines.append("" if points is None else " ".join(
+            f"{_fmt(x)} {_fmt(y)} {int(p)}"
+            for (x, y), p in zip(points.xy[i], points.ids[i], strict=True)))
+    if points is not None:
+        pts = points3d_text(points)
+    else:
+        pts = "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, " \
+              "B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n# Number of points: 0, mean track " \
+              "length: 0\n"
     return {
         "cameras.txt": "\n".join(cam_lines) + "\n",
         "images.txt": "\n".join(img_lines) + "\n",
@@ -121,15 +148,17 @@ def _pycolmap():
 
 
 def write_colmap(
-    cams: Cameras, folder: str | Path, shared_camera: bool = False, binary: bool = False
+    cams: Cameras, folder: str | Path, shared_camera: bool = False, binary: bool = False,
+    groups: list[int] | None = None, points: Points | None = None,
 ) -> Path:
     """Write a COLMAP sparse model (text, or .bin via pycolmap) into `folder`; returns it.
+    groups, points: see `colmap_text`.
 
     Stale model files of the other kind (.bin vs .txt) in the folder are removed, since COLMAP
     prefers .bin when both exist.
     """
     folder = Path(folder)
-    files = colmap_text(cams, shared_camera)
+    files = colmap_text(cams, shared_camera, groups, points)
     pycolmap = _pycolmap() if binary else None
     with atomic_folder(folder) as tmp:
         if binary:

@@ -1,15 +1,21 @@
 """cams.json: the package's own, versioned camera file (DESIGN.md "File formats").
 
 {
-  "format": "relpose.cameras/1",
+  "format": "relpose.cameras/2",
   "convention": "opencv world-to-camera: x_cam = R_cam_from_world @ X_world + t; ...",
   "model": {"name": ..., "sha256": ...} | null,
   "solver": {"method": ..., "iterations": ..., "samples": ..., "seed": ...} | null,
   "images": [{"name", "width", "height", "R_cam_from_world" (3x3), "t" (3), "focal",
-              "confidence", optional "box" [x1, y1, x2, y2] and "box_source"}, ...]
+              "confidence", optional "box" [x1, y1, x2, y2] and "box_source", optional
+              "source", "translation", "camera"}, ...]
 }
 "box": the object box the network's crop was cut around, in displayed-photo pixels; "box_source"
 says where it came from: "bboxes" | "masks" | "auto" (estimated) | "whole" (the whole image).
+"source": where the rotation came from: "reconstruction" (the photos' geometry) | "learned";
+"translation": "object-facing" (t = (0, 0, d)) | "reconstruction" (the geometry's own, in the
+same frame: the object's centre at the origin, the reconstructed cameras' mean distance d);
+"camera": the camera group (one per image size and EXIF phone model; images of a group share
+their intrinsics), 0-based. Version 2 added these three; version 1 files still read.
 Other meta entries are kept under "meta". Other tools read these keys: keep them stable.
 """
 
@@ -26,7 +32,10 @@ from relpose_cli.errors import RelposeError
 from relpose_cli.geometry.cameras import Cameras
 from relpose_cli.io import write_text_atomic
 
-FORMAT = "relpose.cameras/1"
+FORMAT = "relpose.cameras/2"
+READ_FORMATS = ("relpose.cameras/1", FORMAT)
+FIELD_VALUES = {"source": ("reconstruction", "learned"),
+                "translation": ("object-facing", "reconstruction")}
 CONVENTION = (
     "opencv world-to-camera: x_cam = R_cam_from_world @ X_world + t; camera +X right, +Y down, "
     "+Z forward; pinhole, principal point at (width/2, height/2), focal in pixels"
@@ -55,10 +64,28 @@ def _jsonable(v: Any) -> Any:
 ImageBox = tuple[list[float], str]  # ([x1, y1, x2, y2] in displayed pixels, source)
 
 
-def cameras_to_dict(cams: Cameras, boxes: list[ImageBox] | None = None) -> dict[str, Any]:
-    """The cams.json document as a dict; `boxes` (one per camera) adds "box" / "box_source"."""
+def _check_fields(fields: list[dict[str, Any]], n: int) -> None:
+    if len(fields) != n:
+        raise RelposeError(f"need one field set per camera: {n} cameras, {len(fields)} given")
+    for f in fields:
+        for key, value in f.items():
+            if key in FIELD_VALUES and value not in FIELD_VALUES[key]:
+                raise ValueError(f"cams.json {key} must be one of {FIELD_VALUES[key]}: {value!r}")
+            if key == "camera" and (not isinstance(value, int) or value < 0):
+                raise ValueError(f"cams.json camera must be a group index >= 0: {value!r}")
+            if key not in (*FIELD_VALUES, "camera"):
+                raise ValueError(f"unknown cams.json image field {key!r}")
+
+
+def cameras_to_dict(cams: Cameras, boxes: list[ImageBox] | None = None,
+                    fields: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The cams.json document as a dict; `boxes` (one per camera) adds "box" / "box_source",
+    `fields` (one dict per camera, `export.points.geometry_cameras`) "source", "translation"
+    and "camera"."""
     if boxes is not None and len(boxes) != len(cams):
         raise RelposeError(f"need one box per camera: {len(cams)} cameras, {len(boxes)} boxes")
+    if fields is not None:
+        _check_fields(fields, len(cams))
     images = []
     for i, name in enumerate(cams.names):
         images.append({
@@ -73,6 +100,8 @@ def cameras_to_dict(cams: Cameras, boxes: list[ImageBox] | None = None) -> dict[
         if boxes is not None:
             images[-1]["box"] = [round(float(v), 2) for v in boxes[i][0]]
             images[-1]["box_source"] = str(boxes[i][1])
+        if fields is not None:
+            images[-1].update(fields[i])
     meta = dict(cams.meta)
     doc: dict[str, Any] = {
         "format": FORMAT,
@@ -86,9 +115,11 @@ def cameras_to_dict(cams: Cameras, boxes: list[ImageBox] | None = None) -> dict[
     return doc
 
 
-def write_cameras(cams: Cameras, path: str | Path, boxes: list[ImageBox] | None = None) -> Path:
-    """Write cams.json atomically (with each image's box and its source, if given)."""
-    text = json.dumps(cameras_to_dict(cams, boxes), indent=2, allow_nan=False)
+def write_cameras(cams: Cameras, path: str | Path, boxes: list[ImageBox] | None = None,
+                  fields: list[dict[str, Any]] | None = None) -> Path:
+    """Write cams.json atomically (with each image's box and its source, and the per-image
+    `fields`, if given)."""
+    text = json.dumps(cameras_to_dict(cams, boxes, fields), indent=2, allow_nan=False)
     return write_text_atomic(path, text + "\n")
 
 
@@ -125,8 +156,9 @@ def cameras_from_dict(doc: Any, source: str = "cams.json") -> Cameras:
     if not isinstance(doc, dict):
         raise RelposeError(f"{source}: expected a JSON object")
     fmt = _field(doc, "format", source)
-    if fmt != FORMAT:
-        raise RelposeError(f"{source}: field 'format' is {fmt!r}, expected {FORMAT!r}")
+    if fmt not in READ_FORMATS:
+        raise RelposeError(f"{source}: field 'format' is {fmt!r}, expected one of "
+                           f"{', '.join(map(repr, READ_FORMATS))}")
     conv = _field(doc, "convention", source)
     if not isinstance(conv, str) or not conv.lower().startswith("opencv"):
         raise RelposeError(f"{source}: field 'convention' must describe the opencv convention")
@@ -202,4 +234,25 @@ def read_image_boxes(path: str | Path) -> dict[str, ImageBox]:
                       and math.isfinite(v) for v in box))
         if ok and box[2] > box[0] and box[3] > box[1]:
             out[im["name"]] = ([float(v) for v in box], str(im.get("box_source", "")))
+    return out
+
+
+def read_image_fields(path: str | Path) -> dict[str, dict[str, Any]]:
+    """The optional per-image "source", "translation" and "camera" of a cams.json (version 2):
+    {name: {field: value}} with the valid ones only (version 1 files have none). Read after
+    `read_cameras`, which validates the rest of the file."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return {}
+    images = doc.get("images") if isinstance(doc, dict) else None
+    out: dict[str, dict[str, Any]] = {}
+    for im in images if isinstance(images, list) else []:
+        if not isinstance(im, dict) or not isinstance(im.get("name"), str):
+            continue
+        f = {k: im[k] for k, ok in FIELD_VALUES.items() if im.get(k) in ok}
+        cam = im.get("camera")
+        if isinstance(cam, int) and not isinstance(cam, bool) and 0 <= cam < 10**6:
+            f["camera"] = cam
+        out[im["name"]] = f
     return out

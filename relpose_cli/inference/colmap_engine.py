@@ -28,6 +28,13 @@ import numpy as np
 from PIL import Image
 
 from relpose_cli.data.images import MASK_THRESHOLD
+from relpose_cli.inference.colmap_images import (
+    camera_groups,
+    camera_mode,
+    scale_focal,
+    stage_images,
+)
+from relpose_cli.inference.sparse_model import sparse_from_pycolmap
 from relpose_cli.log import logger
 
 MAPPERS = ("global", "incremental")
@@ -75,6 +82,8 @@ MIN_KEPT = 0.25  # a shrunk mask keeping less of the object than this: the mask 
 MIN_POINTS = 8
 WELL_SEEN = 100
 MIN_EDGE_INLIERS = 30
+# Keep the largest model (cameras, 2D points, coloured 3D points) for the exports' points
+KEEP_MODEL = True
 
 
 @dataclass
@@ -91,6 +100,11 @@ class Reconstruction:
     bundle_adjusted_focal: float | None = None
     unsupported: list[int] = field(default_factory=list)  # registered, dropped by `supported`
     verified_edges: int = 0  # general two-view edges with >= focal_calibration.MIN_INLIERS
+    # each registered image's focal in photo pixels (its camera's: one per size and EXIF model)
+    focals: dict[int, float] = field(default_factory=dict)
+    # the model itself (`sparse_model.SparseModel`: every registered image's camera, pose and
+    # 2D points, the 3D points with colour and track), for points in the exports; None without
+    sparse: object | None = None
 
 
 def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
@@ -110,22 +124,29 @@ def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
 
 
 def _largest(maps: dict, index: dict[str, int], edges: Sequence[tuple[int, int, int]],
-             mapper: str) -> Reconstruction:
-    """The mapper's largest reconstruction as a `Reconstruction`: the cameras `supported`
-    keeps, the others registered listed as unsupported, the shared camera's focal."""
-    best = Reconstruction(mapper=mapper)
+             mapper: str, scales: Sequence[tuple[float, float]] | None = None
+             ) -> tuple[Reconstruction, object | None]:
+    """The mapper's largest reconstruction as a `Reconstruction` (the cameras `supported`
+    keeps, the others registered listed as unsupported, the shared camera's focal and each
+    registered image's, in photo pixels: `scales` are photo pixels per staged pixel), and that
+    pycolmap model (None when nothing registered)."""
+    best, model = Reconstruction(mapper=mapper), None
     for rec in maps.values():
         posed = {index[im.name]: im for im in rec.images.values()
                  if im.has_pose and im.name in index}
         if len(posed) > len(best.rotations) + len(best.unsupported):
             keep = supported({k: im.num_points3D for k, im in posed.items()}, edges)
-            focals = [float(c.params[0]) for c in rec.cameras.values()]
+            focals = {k: scale_focal(float(im.camera.params[0]),
+                                     scales[k] if scales is not None else (1.0, 1.0))
+                      for k, im in posed.items()}
+            shared = len(rec.cameras) == 1 and focals
             best = Reconstruction(
                 {k: np.asarray(posed[k].cam_from_world().rotation.matrix(), np.float64)
                  for k in keep},
-                focals[0] if len(focals) == 1 else None, mapper,
-                unsupported=sorted(set(posed) - set(keep)))
-    return best
+                next(iter(focals.values())) if shared else None, mapper,
+                unsupported=sorted(set(posed) - set(keep)), focals=focals)
+            model = rec
+    return best, model
 
 
 def supported(points: dict[int, int], edges: Sequence[tuple[int, int, int]]) -> list[int]:
@@ -198,10 +219,12 @@ def _box_mask(box, w: int, h: int) -> np.ndarray:
 def _write_masks(folder: Path, names: Sequence[str], sizes: Sequence[tuple[int, int]],
                  boxes: Sequence | None, masks: Sequence | None = None,
                  orientations: Sequence[int] | None = None,
-                 margin: float = MASK_MARGIN) -> bool:
+                 margin: float = MASK_MARGIN,
+                 out_sizes: Sequence[tuple[int, int]] | None = None) -> bool:
     """COLMAP mask files (white = keep features): the object mask, grown or shrunk by `margin`
     (`grow_mask`), where one is given, else the object box, else the whole image; False (no
-    files) when there are neither."""
+    files) when there are neither. out_sizes: the (w, h) of the images COLMAP reads where they
+    are copies smaller than the photos (`colmap_images.stage_images`)."""
     if (boxes is None or all(b is None for b in boxes)) and (
             masks is None or all(m is None for m in masks)):
         return False
@@ -222,7 +245,12 @@ def _write_masks(folder: Path, names: Sequence[str], sizes: Sequence[tuple[int, 
         if keep is None:
             box = boxes[k] if boxes is not None else None
             keep = np.ones((h, w), bool) if box is None else _box_mask(box, w, h)
-        Image.fromarray(keep.astype(np.uint8) * 255).save(folder / f"{name}.png")
+        mask = Image.fromarray(keep.astype(np.uint8) * 255)
+        if out_sizes is not None and tuple(out_sizes[k]) != (w, h):
+            mask = mask.resize(tuple(out_sizes[k]), Image.Resampling.NEAREST)
+        target = folder / f"{name}.png"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        mask.save(target)
     return True
 
 
@@ -298,6 +326,7 @@ def reconstruct(
     masks: Sequence | None = None,
     mask_margin: float = MASK_MARGIN,
     focal: float | None = None,
+    models: Sequence[str] | None = None,
 ) -> Reconstruction:
     """Reconstruct the photos `paths` (displayed sizes `sizes`, optional object boxes in
     displayed pixels). Photos with an EXIF rotation are handed to COLMAP as displayed, so its
@@ -309,7 +338,8 @@ def reconstruct(
     `mask_margin` times the long side; photos without a usable mask keep their box (or the
     whole image). focal: a known focal in pixels (--focal, EXIF) the shared camera starts from;
     without it the focal is self-calibrated from the view graph (`focal_calibration`) before
-    mapping, and the mapper refines it either way."""
+    mapping, and the mapper refines it either way. models: each photo's EXIF "Make Model"
+    (`PhotoSet.camera_models`): one camera per (size, model), `colmap_images.camera_groups`."""
     if mapper not in MAPPERS:
         raise ValueError(f"unknown mapper {mapper!r}")
     try:
@@ -321,48 +351,44 @@ def reconstruct(
     pycolmap.logging.minloglevel = 3  # COLMAP logs every step: keep its lines off the terminal
     try:
         return _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper, seed, masks,
-                            mask_margin, focal)
+                            mask_margin, focal, models)
     finally:
         pycolmap.logging.minloglevel = level
 
 
 def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed: int,
                  masks=None, mask_margin: float = MASK_MARGIN,
-                 focal: float | None = None) -> Reconstruction:
+                 focal: float | None = None, models=None) -> Reconstruction:
     from relpose_cli.inference.focal_calibration import MIN_INLIERS, Calibration, calibrate
     from relpose_cli.inference.pair_shortlist import choose_pairs
 
     pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
-    names = [f"{k:03d}{Path(p).suffix.lower()}" for k, p in enumerate(paths)]
+    groups = camera_groups(sizes, models)
     with tempfile.TemporaryDirectory(prefix="relpose-colmap-") as tmp:
         tmp_path = Path(tmp)
         images, mask_dir, out = tmp_path / "images", tmp_path / "masks", tmp_path / "sparse"
         for d in (images, mask_dir, out):
             d.mkdir()
-        for k, (name, p) in enumerate(zip(names, paths, strict=True)):
-            if orientations is not None and orientations[k] != 1:
-                from relpose_cli.data.images import read_image
-
-                names[k] = name = f"{k:03d}.png"
-                Image.fromarray(read_image(p)).save(images / name)
-            else:
-                (images / name).symlink_to(Path(p).resolve())
+        staged = stage_images(images, paths, sizes, orientations, groups, MAX_IMAGE_SIZE)
+        names = staged.names
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "SIMPLE_RADIAL"
-        masked = _write_masks(mask_dir, names, sizes, boxes, masks, orientations, mask_margin)
+        masked = _write_masks(mask_dir, names, sizes, boxes, masks, orientations, mask_margin,
+                              out_sizes=staged.sizes)
         if masked:
             reader.mask_path = str(mask_dir)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size, extraction.sift.first_octave = sift_scale(sizes)
         extraction.sift.max_num_features = MAX_FEATURES
-        shared = len(set(map(tuple, sizes))) == 1  # one camera needs one image size
+        shared = len(set(groups)) == 1  # one camera for the set
         if focal is not None and shared:
-            w, h = sizes[0]
-            reader.camera_params = f"{focal},{w / 2},{h / 2},0"
+            w, h = staged.sizes[0]
+            f = focal / ((staged.scales[0][0] + staged.scales[0][1]) / 2)
+            reader.camera_params = f"{f},{w / 2},{h / 2},0"
         db = tmp_path / "database.db"
         calibration = Calibration()
         try:
-            mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
+            mode = camera_mode(pycolmap, groups)
             # images get their database ids here, in `names` order: the extractor's threads
             # would number them as they finish, and the mappers' results depend on the ids
             pycolmap.Database.open(db).close()
@@ -393,13 +419,16 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             edges = _general_edges(pycolmap, db, index)
             # the same count as focal_calibration.count_verified_edges, from the edges in hand
             verified = sum(inliers >= MIN_INLIERS for _, _, inliers in edges)
-            best = _largest(run_mapper(pycolmap, db, images, out, mapper, seed), index, edges,
-                            mapper)
+            best, model = _largest(run_mapper(pycolmap, db, images, out, mapper, seed), index,
+                                   edges, mapper, staged.scales)
+            if model is not None and KEEP_MODEL:
+                best.sparse = sparse_from_pycolmap(model, images, index, paths, staged.scales)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
             logger.warning("COLMAP reconstruction failed (%s): learned energies only", e)
             return Reconstruction(mapper=mapper)
-    best.calibrated_focal, best.verified_edges = calibration.focal, verified
-    best.bundle_adjusted_focal = calibration.bundle_adjusted
+    best.calibrated_focal = scale_focal(calibration.focal, staged.scales[0])
+    best.bundle_adjusted_focal = scale_focal(calibration.bundle_adjusted, staged.scales[0])
+    best.verified_edges = verified
     logger.info("COLMAP (%s mapper) registered %d of %d images, %d of them with too little "
                 "support (focal %s, view graph %s)", best.mapper,
                 len(best.rotations) + len(best.unsupported), len(paths), len(best.unsupported),

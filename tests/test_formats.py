@@ -1,0 +1,204 @@
+"""Photos as people have them: HEIC, WebP, TIFF, AVIF, 16-bit and RGBA PNG, CMYK JPEG, large
+JPEGs; and the copies COLMAP gets of the files it cannot read."""
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image, features
+
+from relpose_cli.data.folder import load_crops, load_photo_set
+from relpose_cli.data.images import (
+    camera_model,
+    exif_focal,
+    heif_available,
+    image_info,
+    image_suffixes,
+    read_image,
+)
+from relpose_cli.inference.colmap_images import (
+    camera_groups,
+    camera_mode,
+    copy_size,
+    stage_images,
+)
+
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_images" / "mug"
+needs_heif = pytest.mark.skipif(not heif_available(), reason="pillow-heif is not installed")
+
+
+def _exif(orientation: int = 1, focal35: int | None = None, model: str = "") -> bytes:
+    ex = Image.Exif()
+    ex[0x0112] = orientation
+    if model:
+        ex[0x010F], ex[0x0110] = model.split()[0], " ".join(model.split()[1:])
+    if focal35 is not None:
+        ex.get_ifd(0x8769)[41989] = focal35
+    return ex.tobytes()
+
+
+def _smooth(h: int = 64, w: int = 96) -> np.ndarray:
+    """A smooth colour picture (lossy codecs keep it within a few levels), no symmetry."""
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    return np.stack([200 * xx + 30, 180 * yy + 40, 120 + 80 * np.sin(3 * xx + 5 * yy)],
+                    -1).clip(0, 255).astype(np.uint8)
+
+
+@needs_heif
+@pytest.mark.parametrize("suffix", [".heic", ".jpg"])
+def test_heic_orientation_focal_and_model_are_read_as_from_a_jpeg(tmp_path, suffix):
+    stored = _smooth()  # 96 x 64 as stored, to be shown turned 90° clockwise (orientation 6)
+    path = tmp_path / f"photo{suffix}"
+    Image.fromarray(stored).save(path, exif=_exif(6, 26, "Apple iPhone 15"), quality=95)
+    w, h, _ = image_info(path)
+    assert (w, h) == (64, 96)  # displayed portrait
+    shown = read_image(path)
+    assert shown.shape == (96, 64, 3)
+    turned = np.rot90(stored, -1)  # what orientation 6 displays
+    assert np.abs(shown.astype(int) - turned).mean() < 4
+    expected = 26 * math.hypot(64, 96) / math.hypot(36, 24)
+    assert exif_focal(path, w, h) == pytest.approx(expected)
+    assert camera_model(path) == "Apple iPhone 15"
+
+
+def test_the_folder_lists_every_readable_kind(tmp_path):
+    kinds = [".jpg", ".png", ".webp", ".tif", ".tiff"]
+    kinds += [".heic"] if heif_available() else []
+    kinds += [".avif"] if features.check("avif") else []
+    assert set(kinds) <= set(image_suffixes())
+    for k, suffix in enumerate(kinds):
+        Image.fromarray(np.roll(_smooth(), 7 * k, axis=1)).save(tmp_path / f"{k}{suffix}")
+    (tmp_path / "notes.txt").write_text("not a photo")
+    (tmp_path / "clip.gif").write_bytes(b"GIF89a")
+    ps = load_photo_set(tmp_path)
+    assert [p.suffix for p in ps.paths] == kinds
+    assert ps.sizes == [(96, 64)] * len(kinds)
+    assert ps.camera_models == [""] * len(kinds)
+
+
+def _lossless_copies(root: Path) -> dict[str, Path]:
+    """The first four mug photos (with their boxes) as decoded pixels in lossless kinds."""
+    names = sorted(p.name for p in (SAMPLE / "images").iterdir())[:4]
+    boxes = json.loads((SAMPLE / "bboxes.json").read_text())
+    out = {}
+    for kind in ("png", "webp", "tif", "png16", "rgba"):
+        folder = root / kind / "images"
+        folder.mkdir(parents=True)
+        for name in names:
+            rgb = np.asarray(Image.open(SAMPLE / "images" / name).convert("RGB"))
+            stem = folder / Path(name).stem
+            if kind == "webp":
+                Image.fromarray(rgb).save(f"{stem}.webp", lossless=True)
+            elif kind == "tif":
+                Image.fromarray(rgb).save(f"{stem}.tif")
+            elif kind == "png16":  # 48-bit PNG: v * 257 per channel
+                cv2.imwrite(f"{stem}.png", rgb[..., ::-1].astype(np.uint16) * 257)
+            elif kind == "rgba":
+                alpha = np.full(rgb.shape[:2] + (1,), 255, np.uint8)
+                Image.fromarray(np.concatenate([rgb, alpha], -1)).save(f"{stem}.png")
+            else:
+                Image.fromarray(rgb).save(f"{stem}.png")
+        (root / kind / "bboxes.json").write_text(json.dumps({Path(n).stem: boxes[n]
+                                                             for n in names}))
+        out[kind] = root / kind
+    return out
+
+
+def test_lossless_copies_give_the_same_crops(tmp_path):
+    folders = _lossless_copies(tmp_path)
+    ref = load_photo_set(folders["png"])
+    ref_crops = load_crops(ref, 64)
+    for kind, folder in folders.items():
+        ps = load_photo_set(folder)
+        assert ps.box_sources == ["bboxes"] * 4 and ps.boxes == ref.boxes, kind
+        crops = load_crops(ps, 64)
+        for a, b in zip(crops, ref_crops, strict=True):
+            assert np.array_equal(a.image, b.image), kind
+            assert a.box == b.box and (a.width, a.height) == (b.width, b.height)
+    # and the JPEG originals decode to exactly these pixels
+    originals = load_crops(load_photo_set(SAMPLE), 64)[:4]
+    for a, b in zip(originals, ref_crops, strict=True):
+        assert np.array_equal(a.image, b.image)
+
+
+@pytest.mark.parametrize("kind", ["heic", "cmyk"])
+def test_lossy_copies_read_close_to_the_originals(tmp_path, kind):
+    if kind == "heic" and not heif_available():
+        pytest.skip("pillow-heif is not installed")
+    src = sorted((SAMPLE / "images").iterdir())[:3]
+    for p in src:
+        im = Image.open(p).convert("RGB")
+        if kind == "heic":
+            im.save(tmp_path / f"{p.stem}.heic", quality=90)
+        else:
+            im.convert("CMYK").save(tmp_path / f"{p.stem}.jpg", quality=95)
+    ps = load_photo_set(tmp_path)
+    assert len(ps) == 3 and ps.sizes == [(320, 240)] * 3
+    for p, q in zip(ps.paths, src, strict=True):
+        diff = np.abs(read_image(p).astype(int) - read_image(q).astype(int))
+        assert diff.mean() < 6, (kind, diff.mean())
+
+
+def test_colmap_gets_copies_of_what_it_cannot_read(tmp_path):
+    pycolmap = pytest.importorskip("pycolmap")
+    src = tmp_path / "src"
+    src.mkdir()
+    pic = Image.fromarray(_smooth())
+    files = {"a.jpg": {}, "b.png": {}, "c.tif": {}, "d.webp": {"lossless": True},
+             "e.jpg": {"exif": _exif(6)}}
+    if heif_available():
+        files["f.heic"] = {}
+    for name, opts in files.items():
+        pic.save(src / name, **opts)
+    pic.convert("CMYK").save(src / "g.jpg")
+    paths = sorted(src.iterdir())
+    sizes = [image_info(p)[:2] for p in paths]
+    orients = [image_info(p)[2] for p in paths]
+    staged = stage_images(tmp_path / "images", paths, sizes, orients, [0] * len(paths), 1600)
+    links = {n for n in staged.names if (tmp_path / "images" / n).is_symlink()}
+    assert links == {"000.jpg", "001.png", "002.tif"}  # what COLMAP decodes itself
+    for name, size in zip(staged.names, sizes, strict=True):
+        bitmap = pycolmap.Bitmap.read(str(tmp_path / "images" / name), as_rgb=False)
+        assert bitmap is not None and (bitmap.width, bitmap.height) == size, name
+    assert staged.scales == [(1.0, 1.0)] * len(paths)
+
+
+def test_large_photos_are_handed_over_at_sift_size(tmp_path, monkeypatch):
+    from relpose_cli.data import images
+
+    monkeypatch.setattr(images, "LARGE_SIDE", 80)
+    Image.fromarray(_smooth(90, 120)).save(tmp_path / "big.jpg", quality=95)
+    Image.fromarray(_smooth(60, 80)).save(tmp_path / "small.jpg", quality=95)
+    paths = [tmp_path / "big.jpg", tmp_path / "small.jpg"]
+    staged = stage_images(tmp_path / "images", paths, [(120, 90), (80, 60)], None, [0, 1], 40)
+    assert staged.names == ["000.png", "001.jpg"]
+    assert staged.sizes == [(40, 30), (80, 60)] and copy_size((120, 90), 40) == (40, 30)
+    assert staged.scales == [(3.0, 3.0), (1.0, 1.0)]
+    assert Image.open(tmp_path / "images" / "000.png").size == (40, 30)
+
+
+def test_one_camera_per_size_and_phone():
+    pycolmap = pytest.importorskip("pycolmap")
+    sizes = [(40, 30)] * 3 + [(30, 40), (40, 30)]
+    models = ["A x", "A x", "B y", "A x", "A x"]
+    assert camera_groups(sizes, models) == [0, 0, 1, 2, 0]
+    assert camera_groups(sizes) == [0, 0, 0, 1, 0]
+    assert camera_mode(pycolmap, [0, 0]) == pycolmap.CameraMode.SINGLE
+    assert camera_mode(pycolmap, [0, 1]) == pycolmap.CameraMode.PER_IMAGE
+    assert camera_mode(pycolmap, [0, 0, 1]) == pycolmap.CameraMode.PER_FOLDER
+
+
+def test_groups_of_several_photos_get_a_folder_each(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(3):
+        Image.fromarray(np.roll(_smooth(), k, axis=1)).save(src / f"{k}.png")
+    paths = sorted(src.iterdir())
+    staged = stage_images(tmp_path / "images", paths, [(96, 64)] * 3, None, [0, 1, 0], 1600)
+    assert staged.names == ["cam00/000.png", "cam01/001.png", "cam00/002.png"]
+    assert all((tmp_path / "images" / n).is_file() for n in staged.names)
+    shutil.rmtree(tmp_path / "images")
