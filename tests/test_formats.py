@@ -202,3 +202,34 @@ def test_groups_of_several_photos_get_a_folder_each(tmp_path):
     assert staged.names == ["cam00/000.png", "cam01/001.png", "cam00/002.png"]
     assert all((tmp_path / "images" / n).is_file() for n in staged.names)
     shutil.rmtree(tmp_path / "images")
+
+
+def test_large_jpegs_are_cropped_from_a_draft_decode(tmp_path, monkeypatch):
+    """Above LARGE_SIDE a JPEG's crop comes from a reduced decode with >= CROP_OVERSAMPLE x
+    the network size across its square: the same box, nearly the same pixels."""
+    from relpose_cli.data import folder as folder_mod
+    from relpose_cli.data import images
+
+    big = cv2.resize(cv2.imread(str(sorted((SAMPLE / "images").iterdir())[0])), (1280, 960),
+                     interpolation=cv2.INTER_CUBIC)
+    cv2.imwrite(str(tmp_path / "big.jpg"), big, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    cv2.imwrite(str(tmp_path / "big2.jpg"), big[:, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    (tmp_path / "bboxes.json").write_text(json.dumps({"big.jpg": [300, 250, 900, 800],
+                                                      "big2.jpg": [380, 250, 980, 800]}))
+    ps = load_photo_set(tmp_path)
+    full = load_crops(ps, 32)
+    reads = []
+    real = images.read_image
+
+    def spy(path, reduce=None):
+        out = real(path, reduce)
+        reads.append(out.shape)
+        return out
+
+    monkeypatch.setattr(folder_mod, "LARGE_SIDE", 1000)
+    monkeypatch.setattr(images, "read_image", spy)
+    reduced = load_crops(ps, 32)
+    assert reads == [(240, 320, 3)] * 2  # 1/4 scale: 690 px square -> 172 px >= 4 x 32
+    for a, b in zip(reduced, full, strict=True):
+        assert a.box == b.box and (a.width, a.height) == (b.width, b.height) == (1280, 960)
+        assert np.abs(a.image.astype(int) - b.image).mean() < 4

@@ -156,6 +156,40 @@ def _residuals(P: np.ndarray, x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray,
     return np.linalg.norm(h[:, :2] / h[:, 2:] - x, axis=1), h[:, 2]
 
 
+def _fit(P: np.ndarray, x: np.ndarray, use: np.ndarray):
+    """(X, inliers, errors) of the point triangulated from the observations `use`."""
+    X = _triangulate(P[use], x[use])
+    if not np.all(np.isfinite(X)):
+        return None, np.zeros(len(x), bool), None
+    err, depth = _residuals(P, x, X)
+    return X, (err <= MAX_ERROR) & (depth > 0), err
+
+
+def _robust_point(P: np.ndarray, x: np.ndarray):
+    """The point of a track (P (L, 3, 4), x (L, 2)): from all observations when they all agree
+    within MAX_ERROR, else from the pair whose point most observations agree with, refitted on
+    those (None when fewer than two agree)."""
+    X, keep, err = _fit(P, x, np.ones(len(x), bool))
+    if X is not None and keep.all():
+        return X, keep, err
+    best_key, best = None, None
+    for a in range(len(x)):
+        for b in range(a + 1, len(x)):
+            pair = np.zeros(len(x), bool)
+            pair[[a, b]] = True
+            Xp, inl, e = _fit(P, x, pair)
+            if Xp is not None and inl[a] and inl[b]:
+                key = (int(inl.sum()), -float(e[inl].mean()))
+                if best_key is None or key > best_key:
+                    best_key, best = key, inl
+    if best is None:
+        return None, None, None
+    X, keep, err = _fit(P, x, best)
+    if X is None or keep.sum() < 2:
+        return None, None, None
+    return X, keep, err
+
+
 def triangulate(cams: Cameras, sparse: SparseModel, posed: Sequence[int]) -> Points:
     """Every track of `sparse` re-triangulated with the final cameras of the images `posed`
     (indices into cams whose translation is the reconstruction's); see the module doc."""
@@ -181,19 +215,9 @@ def triangulate(cams: Cameras, sparse: SparseModel, posed: Sequence[int]) -> Poi
         cam_idx = np.array([o[0] for o in obs])
         x = np.array([o[2] for o in obs])
         P = P_all[cam_idx]
-        keep = np.ones(len(obs), bool)
-        for _ in range(3):
-            if keep.sum() < 2:
-                break
-            X = _triangulate(P[keep], x[keep])
-            if not np.all(np.isfinite(X)):
-                keep[:] = False
-                break
-            err, depth = _residuals(P, x, X)
-            new = (err <= MAX_ERROR) & (depth > 0)
-            if np.array_equal(new, keep):
-                break
-            keep = new
+        X, keep, err = _robust_point(P, x)
+        if X is None:
+            continue
         if keep.sum() < 2 or len(set(cam_idx[keep])) < 2:
             continue
         rays = centres[cam_idx[keep]] - X
