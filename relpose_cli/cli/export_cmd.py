@@ -43,39 +43,6 @@ def _check_out(out: Path, to: str, force: bool) -> None:
         raise RelposeError(f"cannot write {out}: folder {out.parent} does not exist")
 
 
-def colmap_extras(cams: Cameras, source: Path | None, points: bool = True):
-    """(camera groups, points) for the COLMAP export of a cams.json `source`: its per-image
-    camera groups (None for a version-1 file), and, when the geometry's model is kept beside it
-    (`sparse_model.sparse_path`) and `points`, its tracks triangulated with the cameras whose
-    translation is the reconstruction's (`export.points.triangulate`); else None."""
-    from relpose_cli.export.json_io import read_image_fields
-    from relpose_cli.inference.sparse_model import read_sparse, sparse_path
-
-    if source is None or not source.is_file():
-        return None, None
-    fields = read_image_fields(source)
-    groups = [fields.get(n, {}).get("camera") for n in cams.names]
-    groups = groups if all(g is not None for g in groups) else None
-    folder = sparse_path(source)
-    if not points or not folder.is_dir():
-        return groups, None
-    from relpose_cli.export.points import triangulate
-
-    sparse = read_sparse(folder)
-    index = {n: k for k, n in enumerate(cams.names)}
-    for im in sparse.images:
-        k = index.get(im.name)
-        if k is None or (im.camera[1], im.camera[2]) != (cams.width[k], cams.height[k]):
-            raise RelposeError(f"the geometry's model {folder} does not belong to {source.name} "
-                               f"({im.name}); remove it or use --no-points")
-    posed = [index[n] for n, f in fields.items()
-             if n in index and f.get("translation") == "reconstruction"]
-    pts = triangulate(cams, sparse, posed)
-    logger.info("%d points from %s, triangulated with %d cameras", len(pts.points), folder,
-                len(posed))
-    return groups, pts
-
-
 def _write(cams: Cameras, to: str, out: Path, shared_camera: bool, binary: bool,
            scale: float | None, images_root: Path | None, source: Path | None = None,
            points: bool = True) -> Path:
@@ -85,6 +52,7 @@ def _write(cams: Cameras, to: str, out: Path, shared_camera: bool, binary: bool,
         return write_cameras(cams, out)
     if to == "colmap":
         from relpose_cli.export.colmap import write_colmap
+        from relpose_cli.export.points import colmap_extras
 
         groups, pts = colmap_extras(cams, source, points)
         return write_colmap(cams, out, shared_camera=shared_camera, binary=binary,

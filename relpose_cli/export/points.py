@@ -20,9 +20,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from relpose_cli.errors import RelposeError
 from relpose_cli.geometry.cameras import Cameras
 from relpose_cli.inference.sparse_model import SparseImage, SparseModel
 from relpose_cli.log import logger
@@ -242,3 +244,35 @@ def points3d_text(points: Points) -> str:
                      + " ".join(str(int(c)) for c in rgb) + f" {float(err)!r} "
                      + " ".join(f"{k + 1} {b}" for k, b in track))
     return "\n".join(lines) + "\n"
+
+
+def colmap_extras(cams: Cameras, source: Path | None, points: bool = True
+                  ) -> tuple[list[int] | None, Points | None]:
+    """(camera groups, points) for the COLMAP export of a cams.json `source`: its per-image
+    camera groups (None for a version-1 file), and, when the geometry's model is kept beside it
+    (`sparse_model.sparse_path`) and `points`, its tracks triangulated with the cameras whose
+    translation is the reconstruction's (`export.points.triangulate`); else None."""
+    from relpose_cli.export.json_io import read_image_fields
+    from relpose_cli.inference.sparse_model import read_sparse, sparse_path
+
+    if source is None or not source.is_file():
+        return None, None
+    fields = read_image_fields(source)
+    groups = [fields.get(n, {}).get("camera") for n in cams.names]
+    groups = groups if all(g is not None for g in groups) else None
+    folder = sparse_path(source)
+    if not points or not folder.is_dir():
+        return groups, None
+    sparse = read_sparse(folder)
+    index = {n: k for k, n in enumerate(cams.names)}
+    for im in sparse.images:
+        k = index.get(im.name)
+        if k is None or (im.camera[1], im.camera[2]) != (cams.width[k], cams.height[k]):
+            raise RelposeError(f"the geometry's model {folder} does not belong to {source.name} "
+                               f"({im.name}); remove it or use --no-points")
+    posed = [index[n] for n, f in fields.items()
+             if n in index and f.get("translation") == "reconstruction"]
+    pts = triangulate(cams, sparse, posed)
+    logger.info("%d points from %s, triangulated with %d cameras", len(pts.points), folder,
+                len(posed))
+    return groups, pts
