@@ -6,8 +6,9 @@
 N evenly spaced photos of the folder are upscaled (Pillow LANCZOS) to 12 MP (3464 px square for
 the 1000-px gold_cape frames, so below `images.LARGE_SIDE`: decoded in full, as any phone photo)
 and to 48 MP (6928 px: decoded at the size each step needs), written as JPEG quality 92 with the
-ground truth alongside, once, into --tmp. Each run is a fresh `relpose solve DIR --out ... -q`
-under /usr/bin/time (peak resident set size, wall time); the two sizes alternate, run after run,
+ground truth alongside, once, into --tmp. Each run is a fresh `relpose solve DIR --out ...`
+under /usr/bin/time (peak resident set size, wall time, CPU time = user + system, which a
+loaded machine disturbs less than the wall time); the two sizes alternate, run after run,
 so a change of the machine's load hits both alike, and the load average is printed with each
 run. --pythonpath runs another checkout's package (e.g. the main branch, for the numbers before
 the change). Prints per size the mean and standard error over the runs and the 48/12 ratios.
@@ -69,19 +70,20 @@ def build(folder: Path, n: int, root: Path) -> dict[str, Path]:
     return out
 
 
-def run(folder: Path, out: Path, pythonpath: str | None) -> tuple[float, float, str]:
-    """(peak RSS MiB, wall s, accuracy line) of one `relpose solve` in a fresh process."""
+def run(folder: Path, out: Path, pythonpath: str | None) -> tuple[float, float, float, str]:
+    """(peak RSS MiB, wall s, CPU s, accuracy line) of one `relpose solve` in a fresh
+    process."""
     env = dict(os.environ)
     if pythonpath:
         env["PYTHONPATH"] = pythonpath
-    cmd = ["/usr/bin/time", "-f", "TIME %M %e", sys.executable, "-m", "relpose_cli", "solve",
+    cmd = ["/usr/bin/time", "-f", "TIME %M %e %U %S", sys.executable, "-m", "relpose_cli", "solve",
            str(folder), "--out", str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise SystemExit(f"failed: {' '.join(cmd)}\n{res.stderr[-3000:]}")
     line = [ln for ln in res.stderr.splitlines() if ln.startswith("TIME ")][-1].split()
     acc = next((ln.strip() for ln in res.stdout.splitlines() if "Acc@" in ln), "")
-    return int(line[1]) / 1024, float(line[2]), acc
+    return int(line[1]) / 1024, float(line[2]), float(line[3]) + float(line[4]), acc
 
 
 def _mean_se(xs: list[float]) -> str:
@@ -102,24 +104,32 @@ def main() -> None:
     if not args.folder.is_dir():
         raise SystemExit(f"photo folder not found: {args.folder}")
     sets = build(args.folder, args.n, args.tmp)
-    stats: dict[str, dict[str, list[float]]] = {k: {"mem": [], "time": []} for k in sets}
+    stats: dict[str, dict[str, list[float]]] = {k: {"mem": [], "time": [], "cpu": []}
+                                                for k in sets}
     print(f"{args.n} photos of {args.folder.name}; package from "
           f"{args.pythonpath or 'the installed checkout'}; {os.cpu_count()} cores")
     for r in range(args.runs):
         for label, folder in sets.items():
             load = os.getloadavg()[0]
-            mem, wall, acc = run(folder, args.tmp / f"cams_{label}.json", args.pythonpath)
+            mem, wall, cpu, acc = run(folder, args.tmp / f"cams_{label}.json",
+                                      args.pythonpath)
             stats[label]["mem"].append(mem)
             stats[label]["time"].append(wall)
-            print(f"run {r + 1} {label}: peak {mem:7.0f} MiB, {wall:6.1f} s, load {load:.2f}"
-                  f"  {acc}", flush=True)
-    print(f"\n{'':6} {'peak MiB (mean ± se)':>22} {'wall s (mean ± se)':>22}")
+            stats[label]["cpu"].append(cpu)
+            print(f"run {r + 1} {label}: peak {mem:7.0f} MiB, wall {wall:6.1f} s, CPU {cpu:6.1f}"
+                  f" s, load {load:.2f}  {acc}", flush=True)
+    print(f"\n{'':6} {'peak MiB (mean ± se)':>22} {'wall s (mean ± se)':>22} "
+          f"{'CPU s (mean ± se)':>22}")
     for label, s in stats.items():
-        print(f"{label:6} {_mean_se(s['mem']):>22} {_mean_se(s['time']):>22}")
+        print(f"{label:6} {_mean_se(s['mem']):>22} {_mean_se(s['time']):>22} "
+              f"{_mean_se(s['cpu']):>22}")
     a, b = stats["48MP"], stats["12MP"]
-    print(f"48MP / 12MP: memory {statistics.fmean(a['mem']) / statistics.fmean(b['mem']):.2f}x, "
-          f"time {statistics.fmean(a['time']) / statistics.fmean(b['time']):.2f}x "
-          f"(target <= 1.3x both); load now {os.getloadavg()[0]:.2f}")
+
+    def ratio(key: str) -> str:
+        return f"{statistics.fmean(a[key]) / statistics.fmean(b[key]):.2f}x"
+
+    print(f"48MP / 12MP: memory {ratio('mem')}, wall time {ratio('time')}, CPU time "
+          f"{ratio('cpu')} (target <= 1.3x); load now {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -102,6 +102,12 @@ UNREADABLE = (UnidentifiedImageError, Image.DecompressionBombError, OSError, Syn
               ValueError)
 
 
+def unreadable(path: str | Path, error: BaseException) -> RelposeError:
+    """The one-line error for a photo its decoder rejects (libheif's messages span lines)."""
+    return RelposeError(f"cannot read image {path}: not a readable image "
+                        f"({' '.join(str(error).split())})")
+
+
 def _open(path: str | Path, reduce: float | None = None) -> Image.Image:
     """Open and decode a photo; `reduce` < 1: a JPEG is decoded at the smallest DCT scale
     (1/2, 1/4, 1/8) that keeps at least that fraction of its size (Pillow's draft mode)."""
@@ -116,7 +122,7 @@ def _open(path: str | Path, reduce: float | None = None) -> Image.Image:
             im.draft(im.mode, (max(1, math.ceil(w * reduce)), max(1, math.ceil(h * reduce))))
         im.load()
     except UNREADABLE as e:
-        raise RelposeError(f"cannot read image {path}: not a readable image ({e})") from None
+        raise unreadable(path, e) from None
     return im
 
 
@@ -189,7 +195,7 @@ def image_info(path: str | Path) -> tuple[int, int, int]:
             w, h = im.size
             orient = exif_orientation(im)
     except UNREADABLE as e:
-        raise RelposeError(f"cannot read image {path}: not a readable image ({e})") from None
+        raise unreadable(path, e) from None
     if orient in (5, 6, 7, 8):
         w, h = h, w
     return w, h, orient

@@ -1,12 +1,17 @@
 """pycolmap as the geometric engine: the photos' own reconstruction, where it registers them.
 
-One shared camera (SIMPLE_RADIAL, so COLMAP refines a single focal length for the set: photos
-of one capture share their lens), SIFT inside the masks (slightly shrunk) or boxes the caller
-passes (`folder.keypoint_region`: the object on a turntable, whose still background would give
-the room's rotation; the whole photos otherwise), matching of every pair (above ten photos of
+One camera per image size and EXIF phone model (SIMPLE_RADIAL, so COLMAP refines one focal
+length for the photos of one capture, which share their lens; `colmap_images.camera_groups`),
+the photos linked or, where COLMAP cannot read them (HEIC, WebP, AVIF, CMYK, EXIF-rotated) or
+they are above 12 MP, handed over as converted copies (`colmap_images.stage_images`), SIFT
+inside the masks (slightly shrunk) or boxes the caller passes (`folder.keypoint_region`: the
+object on a turntable, whose still background would give the room's rotation; the whole
+photos otherwise), matching of every pair (above ten photos of
 a shortlist, `pair_shortlist`), then a mapper. The largest reconstruction's cameras that the
 geometry pins down (`supported`) are returned by image index; images it leaves out, or every
-image when mapping fails, are simply absent. Nothing here imports pycolmap until it is
+image when mapping fails, are simply absent; the model itself (cameras, 2D points, coloured 3D
+points, in the photos' names and pixels) is kept as `Reconstruction.sparse` for the exports'
+points (`sparse_model`, `export.points`). Nothing here imports pycolmap until it is
 called, and a missing pycolmap or a failed reconstruction is one warning line and an empty
 result, never an error.
 
