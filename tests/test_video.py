@@ -12,6 +12,7 @@ from relpose_cli.data.video import (
     default_frames_dir,
     extract_frames,
     frame_name,
+    frames_folder,
     is_video,
     pick_frames,
 )
@@ -58,6 +59,9 @@ def test_the_sharpest_frame_of_each_stretch_is_picked(clip, tmp_path):
         assert frame.shape == (240, 320, 3) and np.abs(frame.astype(int) - view).mean() < 8
     ps = load_photo_set(out)  # an ordinary photo folder
     assert ps.names == [p.name for p in paths]
+    folder = frames_folder(path, N, None, tmp_path / "run" / "cams.json")
+    assert folder == tmp_path / "run" / "clip_frames"
+    assert sorted(p.name for p in folder.iterdir()) == ps.names
 
 
 def test_fewer_frames_spread_over_the_whole_clip(clip, tmp_path):
@@ -116,5 +120,10 @@ def test_bad_input_is_one_clear_error(clip, tmp_path):
     with pytest.raises(RelposeError, match="not a folder"):
         extract_frames(path, 3, tmp_path / "file")
     assert not list(tmp_path.glob("frame_*"))
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    (mixed / "holiday.jpg").write_bytes(b"x")
+    with pytest.raises(RelposeError, match="holds other photos"):
+        extract_frames(path, 3, mixed)
     assert default_frames_dir(path, tmp_path / "out" / "cams.json") == (
         tmp_path / "out" / "clip_frames")

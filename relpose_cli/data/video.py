@@ -9,7 +9,8 @@ index, six digits) into `out_dir`, each atomically. The phone's rotation metadat
 display matrix) is applied: OpenCV >= 4.5 rotates the frames itself (`CAP_PROP_ORIENTATION_AUTO`,
 on by default; set here explicitly), so a portrait clip gives portrait frames. Frames of an
 earlier extraction into the same folder that are not picked again are removed, so the folder
-holds exactly this clip's frames. The frames carry no EXIF, so the focal comes from the geometry
+holds exactly this clip's frames; a folder holding other photos is refused (they would join
+the photo set). The frames carry no EXIF, so the focal comes from the geometry
 or the default field of view. nerfstudio's `ns-process-data video` does the same job.
 """
 
@@ -99,6 +100,19 @@ def pick_frames(scores: list[float], n: int) -> list[int]:
                                                             strict=True)]
 
 
+def _check_frames_dir(out_dir: Path) -> None:
+    """The frames folder becomes the photo set: it must hold no photos but earlier frames."""
+    from relpose_cli.data.images import image_suffixes
+
+    if not out_dir.is_dir():
+        return
+    others = sorted(p.name for p in out_dir.iterdir() if p.suffix.lower() in image_suffixes()
+                    and not FRAME_NAME.match(p.name))
+    if others:
+        raise RelposeError(f"frames folder {out_dir} holds other photos ({', '.join(others[:3])}"
+                           f"{' ...' if len(others) > 3 else ''}); give an empty folder")
+
+
 def extract_frames(video: str | Path, n: int, out_dir: str | Path) -> list[Path]:
     """Write n frames of `video` spread evenly over it, each the sharpest of its stretch, as
     JPEGs `frame_<index>.jpg` in `out_dir` (created if missing); returns their paths in frame
@@ -108,6 +122,7 @@ def extract_frames(video: str | Path, n: int, out_dir: str | Path) -> list[Path]
         raise RelposeError(f"--frames must be at least {MIN_FRAMES}, got {n}")
     if out_dir.exists() and not out_dir.is_dir():
         raise RelposeError(f"frames folder {out_dir} exists and is not a folder")
+    _check_frames_dir(out_dir)
     scores = frame_scores(video)
     if n > len(scores):
         raise RelposeError(f"{video.name} has {len(scores)} frames; cannot take {n}")
@@ -141,3 +156,12 @@ def extract_frames(video: str | Path, n: int, out_dir: str | Path) -> list[Path]
             old.unlink()
     logger.info("%d of %d frames of %s written to %s", n, len(scores), video.name, out_dir)
     return paths
+
+
+def frames_folder(video: str | Path, n: int, frames_dir: str | Path | None,
+                  out: str | Path) -> Path:
+    """What `relpose solve clip.mp4 --frames N [--frames-dir DIR] --out cams.json` reads: the
+    clip's N frames extracted into DIR (default `default_frames_dir`), as a photo folder."""
+    folder = Path(frames_dir) if frames_dir is not None else default_frames_dir(video, out)
+    extract_frames(video, n, folder)
+    return folder
