@@ -34,6 +34,7 @@ import torch
 from relpose_cli.data.images import to_tensor
 from relpose_cli.data.sampling import uniform_indices
 from relpose_cli.eval import evaluate as ev
+from relpose_cli.eval import datasets, estimators
 from relpose_cli.inference.pipeline import build_scorer
 from relpose_cli.inference.solvers import coordinate_ascent, mst
 from relpose_cli.inference.solvers.coordinate_ascent import FAITHFUL_ITERATIONS, FAITHFUL_SAMPLES
@@ -50,10 +51,10 @@ def run(args: argparse.Namespace) -> None:
     rows_path.parent.mkdir(parents=True, exist_ok=True)
     done = {(r["sequence"], r["n"], r["method"]) for r in read_rows([rows_path])}
     model = load_model(args.weights)
-    dataset = ev.synthetic_dataset(args.objects, args.views, model.config.image_size, args.seed)
+    dataset = datasets.synthetic_dataset(args.objects, args.views, model.config.image_size, args.seed)
     shard = ev.parse_shard(args.shard)
-    estimators = {FAST: ev.model_estimator(model),
-                  FAITHFUL: ev.model_estimator(model, samples=args.samples)}
+    estimators = {FAST: estimators.model_estimator(model),
+                  FAITHFUL: estimators.model_estimator(model, samples=args.samples)}
     seqs = ev.shard_sequences(dataset.sequences(), shard)
     if shard[0] == 0 and seqs:
         for n in args.ns:

@@ -251,16 +251,13 @@ def test_html_shows_photos_with_boxes(photos, weights, tmp_path):
 @pytest.mark.parametrize("category", ["toy_car", "chair"])
 def test_rendered_object_on_a_cluttered_backdrop_gets_its_box(tmp_path, category):
     """The project's renderer: a procedural object in front of a moving noise backdrop."""
+    from relpose_cli.synthetic.backgrounds import Backdrop
+    from relpose_cli.synthetic.crops import mask_box
     from relpose_cli.synthetic.objects import load_object
     from relpose_cli.synthetic.procedural import procedural_spec
     from relpose_cli.synthetic.render import Lights
-    from relpose_cli.synthetic.sequences import (
-        Backdrop,
-        frame_camera,
-        mask_box,
-        render_frame,
-        sample_rotations,
-    )
+    from relpose_cli.synthetic.sequences import render_frame
+    from relpose_cli.synthetic.viewpoints import frame_camera, sample_rotations
 
     rng = np.random.default_rng(1)
     try:

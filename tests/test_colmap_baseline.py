@@ -6,7 +6,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from relpose_cli.eval import colmap_baseline as cb
-from relpose_cli.eval.evaluate import Views, model_estimator
+from relpose_cli.eval.estimators import model_estimator
+from relpose_cli.eval.evaluate import Views
 
 
 def test_unregistered_are_identity():

@@ -21,6 +21,7 @@ from relpose_cli.inference.colmap_engine import (
     reconstruct,
     supported,
 )
+from relpose_cli.inference.options import SolveOptions
 from relpose_cli.inference.pipeline import (
     MIN_REGISTERED,
     colmap_hybrid_rotations,
@@ -58,7 +59,7 @@ def _mesh_and_renderer():
 
 def _orbit(k: int) -> np.ndarray:
     """R_cam_from_object of view k: azimuth 10° k, elevation 25°, looking at the centre."""
-    from relpose_cli.synthetic.sequences import look_at_np
+    from relpose_cli.synthetic.viewpoints import look_at_np
 
     az, el = math.radians(10 * k), math.radians(25)
     centre = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
@@ -90,8 +91,8 @@ def still_turntable(tmp_path_factory) -> tuple[list[Path], list[np.ndarray], lis
     """The mesh turning on a turntable: eight 384-px views, 10° apart, in front of one still
     textured wall (the project's procedural labels), lit from the still camera -> paths,
     alpha masks, truth R (camera in the object frame)."""
-    from relpose_cli.synthetic.procedural import tex_label
     from relpose_cli.synthetic.render import Camera, Lights
+    from relpose_cli.synthetic.textures import tex_label
 
     obj, renderer = _mesh_and_renderer()
     rng = np.random.default_rng(0)
@@ -391,8 +392,8 @@ def test_too_few_registered_is_learned_only_bit_for_bit(model_and_images):
                          torch.float64).numpy()
     recon = Reconstruction({k: R[k] for k in range(MIN_REGISTERED - 1)}, 500.0)
     with torch.no_grad():
-        hybrid = colmap_hybrid_rotations(model, images, recon, seed=3)
-        plain = estimate_rotations(model, images, seed=3)
+        hybrid = colmap_hybrid_rotations(model, images, recon, SolveOptions(seed=3))
+        plain = estimate_rotations(model, images, SolveOptions(seed=3))
     assert torch.equal(hybrid.rotations, plain.rotations)
     assert not hybrid.settings["colmap_used"]
 
@@ -403,7 +404,7 @@ def test_registered_cameras_are_kept(model_and_images, registered):
     R = random_rotations(5, torch.Generator().manual_seed(2), torch.float64).numpy()
     recon = Reconstruction({k: R[k] for k in range(5 - registered, 5)}, 500.0)
     with torch.no_grad():
-        res = colmap_hybrid_rotations(model, images, recon, seed=0)
+        res = colmap_hybrid_rotations(model, images, recon)
     out = {k: res.rotations[k].numpy() for k in range(5)}
     assert np.allclose(out[0], np.eye(3))  # the usual gauge
     kept = {k: out[k] for k in recon.rotations}

@@ -16,6 +16,7 @@ from relpose_cli.cli import eval_cmd
 from relpose_cli.cli.app import app
 from relpose_cli.data.co3d import Sequence
 from relpose_cli.errors import RelposeError
+from relpose_cli.eval import datasets, reports, results
 from relpose_cli.eval import evaluate as ev
 
 S = 8
@@ -23,7 +24,8 @@ OFF40 = Rotation.from_rotvec(np.radians(40) * np.array([1.0, 0.0, 0.0])).as_matr
 OFF10 = Rotation.from_rotvec(np.radians(10) * np.array([0.0, 1.0, 0.0])).as_matrix()
 
 
-def fake_dataset(spec: dict[str, list[int]], seed: int = 0) -> tuple[ev.InMemoryDataset, dict]:
+def fake_dataset(spec: dict[str, list[int]],
+                 seed: int = 0) -> tuple[datasets.InMemoryDataset, dict]:
     """Sequences {category: [n_frames, ...]} whose crops encode (sequence id, frame index)."""
     seqs, images, gt = [], {}, {}
     sid = 0
@@ -41,7 +43,7 @@ def fake_dataset(spec: dict[str, list[int]], seed: int = 0) -> tuple[ev.InMemory
                                  R=R, t=np.zeros((length, 3)), K=np.tile(np.eye(3), (length, 1, 1)),
                                  sizes=np.full((length, 2), S)))
             sid += 1
-    return ev.InMemoryDataset("fake", seqs, images), gt
+    return datasets.InMemoryDataset("fake", seqs, images), gt
 
 
 def fake_estimator(gt: dict) -> ev.Estimator:
@@ -129,15 +131,15 @@ def test_two_shards_merged_equal_unsharded():
     shards = [ev.run_evaluation(ds, est, _cfg(sampling="random", seed=3, shard=(k, 2)))
               for k in range(2)]
     assert all(0 < len(s["rows"]) < len(full["rows"]) for s in shards)
-    merged = ev.merge_results(shards[::-1])
+    merged = results.merge_results(shards[::-1])
     assert _strip(merged) == _strip(full)
     with pytest.raises(RelposeError, match="missing shard"):
-        ev.merge_results(shards[:1])
+        results.merge_results(shards[:1])
     other = ev.run_evaluation(ds, est, _cfg(sampling="uniform", seed=3, shard=(1, 2)))
     with pytest.raises(RelposeError, match="different 'sampling'"):
-        ev.merge_results([shards[0], other])
+        results.merge_results([shards[0], other])
     with pytest.raises(RelposeError, match="inconsistent shards"):
-        ev.merge_results([shards[0], shards[0]])
+        results.merge_results([shards[0], shards[0]])
 
 
 def test_nothing_to_evaluate_is_a_clear_error():
@@ -155,11 +157,11 @@ def test_nothing_to_evaluate_is_a_clear_error():
 def test_reports(tmp_path):
     ds, gt = fake_dataset({"hydrant": [12, 9], "ball": [6]})
     res = ev.run_evaluation(ds, fake_estimator(gt), _cfg())
-    md = ev.markdown_report(res)
+    md = reports.markdown_report(res)
     assert "| mst | seen |" in md and "N=5" in md and "60.0 / 60.0" in md
-    csv = ev.csv_report(res).splitlines()
+    csv = reports.csv_report(res).splitlines()
     assert csv[0].startswith("dataset,category") and len(csv) == 1 + len(res["rows"])
-    png = ev.plot_accuracy(res, tmp_path / "acc.png")
+    png = reports.plot_accuracy(res, tmp_path / "acc.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
@@ -170,7 +172,7 @@ def test_reports(tmp_path):
 def fake_models(monkeypatch):
     """CLI runs without a network: no model, the estimator maps CO3D crops back to their GT."""
 
-    def fake_model_estimator(model, regression, iterations=None, samples=None, votes=False):
+    def fake_model_estimator(model, regression, opts=None):
         def estimate(views, method):
             # the CLI test fixture's rotations are recovered from the source file names
             R = np.stack([_GT[str(p)] for p in views.paths])
@@ -181,7 +183,7 @@ def fake_models(monkeypatch):
         return estimate
 
     monkeypatch.setattr(eval_cmd, "_load_models", lambda *a: (None, None))
-    monkeypatch.setattr(ev, "model_estimator", fake_model_estimator)
+    monkeypatch.setattr(eval_cmd, "model_estimator", fake_model_estimator)
 
 
 _GT: dict[str, np.ndarray] = {}
@@ -333,10 +335,10 @@ def test_cli_tiny_model_synthetic_and_folder(tmp_path):
 def test_synthetic_renders_without_background_photos_say_so(monkeypatch, caplog):
     import logging
 
-    from relpose_cli.eval.evaluate import synthetic_dataset
-    from relpose_cli.synthetic import sequences
+    from relpose_cli.eval.datasets import synthetic_dataset
+    from relpose_cli.synthetic import backgrounds
 
-    monkeypatch.setattr(sequences, "_photo_paths", lambda: ())
+    monkeypatch.setattr(backgrounds, "_photo_paths", lambda: ())
     with caplog.at_level(logging.WARNING, logger="relpose"):
         synthetic_dataset(n_objects=1, n_views=3, image_size=32, categories=["ball"])
     warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]

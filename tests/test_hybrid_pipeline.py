@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -23,9 +24,10 @@ from relpose_cli.geometry.rotations import random_rotations
 from relpose_cli.inference import colmap_engine
 from relpose_cli.inference import pipeline as pl
 from relpose_cli.inference.colmap_engine import Reconstruction
+from relpose_cli.inference.options import SolveOptions
 
 runner = CliRunner()
-TABLE = {"level": 2, "coarse_level": 1, "top_cells": 8}  # small tables keep the tests fast
+SMALL = SolveOptions(grid_level=2, coarse_level=1, top_cells=8)  # small tables keep tests fast
 GT_CONVENTION = "opencv world-to-camera: x_cam = R @ X_world + t"
 TRUTH = random_rotations(4, torch.Generator().manual_seed(7), torch.float64).numpy()
 
@@ -102,9 +104,9 @@ def test_hybrid_with_too_few_registered_is_the_learned_solve_for_any_method(mode
     recon = Reconstruction({0: TRUTH[0], 1: TRUTH[1]}, 500.0)
     with torch.no_grad():
         for method in ("mst", "coordinate-ascent"):
-            learned = pl.estimate_rotations(model, images, method=method, seed=2, **TABLE)
-            hybrid = pl.colmap_hybrid_rotations(model, images, recon, seed=2, method=method,
-                                                **TABLE)
+            opts = replace(SMALL, method=method, seed=2)
+            learned = pl.estimate_rotations(model, images, opts)
+            hybrid = pl.colmap_hybrid_rotations(model, images, recon, opts)
             assert torch.equal(learned.rotations, hybrid.rotations)
             assert torch.equal(learned.confidence, hybrid.confidence)
             assert not hybrid.settings["colmap_used"] and hybrid.settings["method"] == method
@@ -114,7 +116,7 @@ def test_hybrid_keeps_the_registered_cameras_and_places_the_rest(model):
     images = _images()
     recon = Reconstruction({k: TRUTH[k] for k in range(3)}, 500.0, unsupported=[3])
     with torch.no_grad():
-        res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, **TABLE)
+        res = pl.colmap_hybrid_rotations(model, images, recon, SMALL)
     assert res.settings["colmap_used"] and res.settings["new"] == [3]
     assert res.settings["colmap_registered"] == 3 and res.settings["colmap_unsupported"] == 1
     assert relative_rotation_errors(res.rotations[:3], TRUTH[:3]).max() < 1e-6
@@ -130,7 +132,7 @@ def test_hybrid_with_every_image_registered_is_colmaps_cameras_without_a_learned
 
     monkeypatch.setattr(pl, "solve_on", no_solve)
     with torch.no_grad():
-        res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, **TABLE)
+        res = pl.colmap_hybrid_rotations(model, images, recon, SMALL)
     assert res.settings["colmap_used"] and res.settings["new"] == []
     assert res.settings["method"] == "coordinate-ascent"
     assert relative_rotation_errors(res.rotations, TRUTH[:4]).max() < 1e-6

@@ -4,6 +4,7 @@ synthetic scorer whose energy peaks at known relative rotations."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.inference import learned_check as lc
 from relpose_cli.inference import pipeline as pl
 from relpose_cli.inference.colmap_engine import Reconstruction
+from relpose_cli.inference.options import SolveOptions
 
 TRUTH = random_rotations(5, torch.Generator().manual_seed(11), torch.float64)
 
@@ -89,11 +91,10 @@ def test_the_hybrid_places_contradicted_cameras_like_unregistered_ones(monkeypat
     images = torch.randn(4, 3, 32, 32, generator=torch.Generator().manual_seed(0))
     recon = Reconstruction({k: TRUTH[k].numpy() for k in range(4)}, 500.0)
     monkeypatch.setattr(lc, "contradicted_cameras", lambda scorer, cams: [2])
-    table = {"level": 2, "coarse_level": 1, "top_cells": 8}
+    table = SolveOptions(grid_level=2, coarse_level=1, top_cells=8)
     with torch.no_grad():
-        res = pl.colmap_hybrid_rotations(model, images, recon, seed=0, **table)
-        unchecked = pl.colmap_hybrid_rotations(model, images, recon, seed=0, check=False,
-                                               **table)
+        res = pl.colmap_hybrid_rotations(model, images, recon, table)
+        unchecked = pl.colmap_hybrid_rotations(model, images, recon, replace(table, check=False))
     assert res.settings["colmap_contradicted"] == [2] and res.settings["new"] == [2]
     assert unchecked.settings["colmap_contradicted"] == [] and unchecked.settings["new"] == []
 

@@ -7,6 +7,7 @@ import torch
 from relpose_cli.eval.metrics import relative_rotation_errors
 from relpose_cli.geometry.rotations import geodesic_distance, random_rotations
 from relpose_cli.geometry.so3_grid import healpix_grid
+from relpose_cli.inference.options import SolveOptions
 from relpose_cli.inference.pairwise import (
     TEST_SHIFT,
     TEST_SHIFTS,
@@ -114,12 +115,12 @@ def test_pipeline_on_fake_model_recovers_truth():
     R = random_rotations(5, torch.Generator().manual_seed(4), torch.float64)
     model = FakeModel()
     for method in ("sequential", "mst", "coordinate-ascent", "gradient-ascent"):
-        res = estimate_rotations(model, fake_images(R), method=method, iterations=5)
+        res = estimate_rotations(model, fake_images(R), SolveOptions(method=method, iterations=5))
         assert res.rotations.shape == (5, 3, 3)
         assert torch.allclose(res.rotations[0], torch.eye(3, dtype=torch.float64))
         acc = pairwise_accuracy(res.rotations, R)
         assert acc[15.0] == 1.0, method
-    res = estimate_rotations(model, fake_images(R), method="coordinate-ascent")
+    res = estimate_rotations(model, fake_images(R), SolveOptions(method="coordinate-ascent"))
     err = torch.as_tensor(relative_rotation_errors(res.rotations, R))
     assert err.max() < 2.0  # model-scored refinement goes well below the grid's cell size
 

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from relpose_cli.synthetic.render import Camera, Lights, Part, RenderObject, get_renderer
-from relpose_cli.synthetic.sequences import look_at_np
+from relpose_cli.synthetic.viewpoints import look_at_np
 
 
 def _cube(centre, size, colour) -> Part:

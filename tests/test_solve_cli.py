@@ -66,17 +66,6 @@ def test_solve_writes_all_outputs(tmp_path, weights):
     assert "camera 0 = I" in res.output.replace("\n", " ")
 
 
-def test_solve_with_dense_votes(tmp_path, weights):
-    root = make_folder(tmp_path / "set")
-    for flag, on in (("--votes", True), ("--no-votes", False)):
-        out = tmp_path / f"cams{flag}.json"
-        res = runner.invoke(app, ["solve", str(root), "--out", str(out), "--weights",
-                                  str(weights), "--geometry", "off", "--iterations", "2",
-                                  "--grid-level", "2", flag, "-q"])
-        assert res.exit_code == 0, res.output
-        assert json.loads(out.read_text())["solver"]["dense_votes"] is on
-
-
 def test_register_keeps_old_cameras(tmp_path, weights):
     root = make_folder(tmp_path / "set", n=4, gt=False, sub="")
     first = tmp_path / "three.json"

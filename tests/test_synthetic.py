@@ -8,22 +8,13 @@ import numpy as np
 import pytest
 
 from relpose_cli.synthetic import procedural
+from relpose_cli.synthetic.cache import ShardDataset, iter_cache
+from relpose_cli.synthetic.crops import crop_resize, jitter_box, mask_box
 from relpose_cli.synthetic.objects import list_objects
 from relpose_cli.synthetic.procedural import CATEGORIES, build, procedural_spec
 from relpose_cli.synthetic.render import Lights
-from relpose_cli.synthetic.sequences import (
-    ShardDataset,
-    build_cache,
-    crop_resize,
-    frame_camera,
-    iter_cache,
-    jitter_box,
-    look_at_np,
-    mask_box,
-    render_frame,
-    render_views,
-    sample_rotations,
-)
+from relpose_cli.synthetic.sequences import build_cache, render_frame, render_views
+from relpose_cli.synthetic.viewpoints import frame_camera, look_at_np, sample_rotations
 
 
 def _check_rotations(R: np.ndarray) -> None:

@@ -1,4 +1,4 @@
-"""Helpers shared by the subcommands: error reporting, consoles, progress bars."""
+"""Helpers shared by the subcommands: error reporting, consoles, progress bars (`progress`)."""
 
 from __future__ import annotations
 
@@ -8,19 +8,13 @@ from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 
 from relpose_cli.errors import RelposeError
+from relpose_cli.progress import err_console, progress
+
+__all__ = ["console", "err_console", "fail", "handle_errors", "progress"]
 
 console = Console()
-err_console = Console(stderr=True)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -46,17 +40,3 @@ def handle_errors(func: F) -> F:
             raise fail("interrupted", 130) from None
 
     return wrapper  # type: ignore[return-value]
-
-
-def progress(quiet: bool = False) -> Progress:
-    """A Rich progress bar on stderr (stdout stays clean for pipelines); disabled when quiet."""
-    return Progress(
-        TextColumn("[progress.description]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=err_console,
-        disable=quiet,
-        transient=False,
-    )

@@ -13,6 +13,11 @@ from rich.table import Table
 from relpose_cli.cli.common import console, err_console, handle_errors, progress
 from relpose_cli.errors import RelposeError
 from relpose_cli.eval import evaluate as ev
+from relpose_cli.eval import reports
+from relpose_cli.eval.datasets import FolderDataset, synthetic_dataset
+from relpose_cli.eval.estimators import model_estimator
+from relpose_cli.eval.results import merge_results
+from relpose_cli.inference.options import SolveOptions
 from relpose_cli.io import write_text_atomic
 
 EXIT_CODES = (
@@ -64,14 +69,14 @@ def _make_dataset(dataset: str, root: Path | None, categories: list[str], split:
     if dataset == "folder":
         if root is None:
             raise RelposeError("--dataset folder needs --root DIR (a folder with cameras_gt.json)")
-        return ev.FolderDataset(root, box=box)
+        return FolderDataset(root, box=box)
     if dataset == "synthetic":
-        return ev.synthetic_dataset(objects, views, image_size, seed, categories or None)
+        return synthetic_dataset(objects, views, image_size, seed, categories or None)
     raise RelposeError(f"unknown dataset {dataset!r}; use co3d, synthetic or folder")
 
 
 def _print_tables(result: dict[str, Any]) -> None:
-    ns, keys, cells = ev.summary_grid(result)
+    ns, keys, cells = reports.summary_grid(result)
     cfg = result["config"]
     t = Table(title=f"Acc@15 / Acc@30 (%) — {cfg['dataset']}, {cfg['sampling']} sampling")
     t.add_column("method")
@@ -80,7 +85,7 @@ def _print_tables(result: dict[str, Any]) -> None:
         t.add_column(f"N={n}", justify="right")
     for m, g in keys:
         vals = [cells.get((m, g, n)) for n in ns]
-        t.add_row(m, g, *[f"{ev._pct(c['acc15'])} / {ev._pct(c['acc30'])}" if c else "—"
+        t.add_row(m, g, *[f"{reports._pct(c['acc15'])} / {reports._pct(c['acc30'])}" if c else "—"
                           for c in vals])
     console.print(t)
     cats = sorted({c["category"] for c in result["per_category"]})
@@ -95,7 +100,7 @@ def _print_tables(result: dict[str, Any]) -> None:
             row = []
             for m, n in cols:
                 c = per.get((m, cat, n))
-                row.append(f"{ev._pct(c['acc15'])} / {ev._pct(c['acc30'])}" if c else "—")
+                row.append(f"{reports._pct(c['acc15'])} / {reports._pct(c['acc30'])}" if c else "—")
             pt.add_row(cat, *row)
         console.print(pt)
     skipped = {n: v for n, v in result["skipped_too_short"].items() if v}
@@ -110,11 +115,11 @@ def write_outputs(result: dict[str, Any], out: Path | None, csv: Path | None,
     if out is not None:
         write_text_atomic(out, json.dumps(result, indent=1) + "\n")
     if csv is not None:
-        write_text_atomic(csv, ev.csv_report(result))
+        write_text_atomic(csv, reports.csv_report(result))
     if markdown is not None:
-        write_text_atomic(markdown, ev.markdown_report(result))
+        write_text_atomic(markdown, reports.markdown_report(result))
     if plot is not None:
-        ev.plot_accuracy(result, plot)
+        reports.plot_accuracy(result, plot)
     if not quiet:
         _print_tables(result)
 
@@ -182,9 +187,6 @@ def main(
     box: Annotated[str, typer.Option("--box", help="folder: photo sets without bboxes.json or "
                                      "masks/ get automatic boxes (auto) or the whole image.")
                    ] = "auto",
-    votes: Annotated[bool, typer.Option(
-        "--votes/--no-votes", help="Add the dense-vote energy to the learned methods "
-        "(experimental; synthetic only: it needs the crops' intrinsics).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or tables.")] = False,
 ) -> None:
     """Evaluate rotation accuracy (Acc@15 / Acc@30 of every ordered pair's relative rotation).
@@ -204,9 +206,9 @@ def main(
     cfg = ev.EvalConfig(ns=_parse_ns(n), sampling=sampling, methods=methods, seed=seed,
                         shard=shard_t, dataset=dataset,
                         extra={"split": split, "subset": subset, "categories": categories,
-                               "iterations": iterations, "samples": samples,
-                               "dense_votes": votes})
+                               "iterations": iterations, "samples": samples})
     cfg.check()
+    opts = SolveOptions(iterations=iterations, samples=samples).validate()
     from relpose_cli.data.autobox import check_mode
 
     box = check_mode(box)
@@ -220,7 +222,7 @@ def main(
         cfg.extra["model"] = model_id(model)
     data = _make_dataset(dataset, root, _split_list(categories), split, subset, size, seed,
                          objects, views, box)
-    estimator = ev.model_estimator(model, regression, iterations, samples, votes=votes)
+    estimator = model_estimator(model, regression, opts)
     seqs = ev.shard_sequences(data.sequences(), shard_t)
     with progress(quiet or (dist is not None and dist[0] != 0)) as bar:
         task = bar.add_task("evaluating", total=len(seqs))
@@ -245,7 +247,7 @@ def _gather(result: dict[str, Any]) -> dict[str, Any] | None:
         tdist.gather_object(result, parts, dst=0)
         if tdist.get_rank() != 0:
             return None
-        return ev.merge_results(list(parts))  # type: ignore[arg-type]
+        return merge_results(list(parts))  # type: ignore[arg-type]
     finally:
         if own:
             tdist.destroy_process_group()
@@ -273,4 +275,4 @@ def merge(
             raise RelposeError(f"result file not found: {p}") from None
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise RelposeError(f"{p}: not valid JSON ({e})") from None
-    write_outputs(ev.merge_results(results), out, csv, markdown, plot, quiet)
+    write_outputs(merge_results(results), out, csv, markdown, plot, quiet)

@@ -14,10 +14,9 @@ from rich.table import Table
 
 from relpose_cli.cli.common import console, handle_errors, progress
 from relpose_cli.errors import RelposeError
-from relpose_cli.inference.methods import METHODS
+from relpose_cli.inference.options import SolveOptions
 
 GEOMETRY_CROP = 32  # crop size under --geometry only (no network looks at the crops)
-GEOMETRY_MODES = ("auto", "off", "only")
 T = TypeVar("T")
 
 
@@ -32,22 +31,11 @@ def _check_parent(path: Path | None, what: str) -> None:
         raise RelposeError(f"cannot write {what} {path}: it is a folder")
 
 
-def _validate(method: str, iterations: int | None, samples: int | None, distance: float,
-              focal: float | None, grid_level: int, coarse_level: int | None) -> None:
-    if method not in METHODS:
-        raise RelposeError(f"unknown --method {method!r}; choose one of {', '.join(METHODS)}")
-    if iterations is not None and iterations < 1:
-        raise RelposeError(f"--iterations must be at least 1, got {iterations}")
-    if samples is not None and samples < 0:
-        raise RelposeError(f"--samples must be non-negative, got {samples}")
+def _check_scalars(distance: float, focal: float | None) -> None:
     if not (distance > 0 and math.isfinite(distance)):
         raise RelposeError(f"--distance must be a positive number, got {distance}")
     if focal is not None and not (focal > 0 and math.isfinite(focal)):
         raise RelposeError(f"--focal must be a positive number of pixels, got {focal}")
-    if not 1 <= grid_level <= 4:
-        raise RelposeError(f"--grid-level must be 1..4, got {grid_level}")
-    if coarse_level is not None and not 0 <= coarse_level <= grid_level:
-        raise RelposeError(f"--coarse-level must be 0..{grid_level}, got {coarse_level}")
 
 
 def known_focal(photo_set, focal: float | None) -> tuple[np.ndarray | None, str]:
@@ -116,19 +104,6 @@ class _Beside:
         if "error" in self._done:
             raise self._done["error"]  # type: ignore[misc]
         return self._done["value"]
-
-
-def _dense_votes(crops, images, prior: np.ndarray | None):
-    """The dense-vote term of the crops, their intrinsics from the focal known so far (the
-    default field of view without one)."""
-    from relpose_cli.geometry.cameras import default_focal
-    from relpose_cli.inference.pipeline import dense_votes_for
-    from relpose_cli.model.dense_votes import photo_crop_intrinsics
-
-    K = [photo_crop_intrinsics(prior[k] if prior is not None else default_focal(c.width, c.height),
-                               c.box, c.width, c.height, images.shape[-1])
-         for k, c in enumerate(crops)]
-    return dense_votes_for(images, np.stack(K))
 
 
 def _final_focal(photo_set, recon, prior: np.ndarray | None, source: str
@@ -258,10 +233,6 @@ def command(
                      "off = learned only; only = the reconstruction alone (no model; images it "
                      "leaves out keep the identity)."),
     ] = "auto",
-    votes: Annotated[
-        bool, typer.Option("--votes/--no-votes", help="Add the dense-vote energy (experimental): "
-                           "descriptor matches between the crops, scored by two-view geometry.")
-    ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
     """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""
@@ -271,11 +242,11 @@ def command(
     from relpose_cli.export.json_io import read_cameras, write_cameras
     from relpose_cli.geometry.cameras import Cameras
 
-    _validate(method, iterations, samples, distance, focal, grid_level, coarse_level)
     geometry = {"colmap": "auto"}.get(geometry, geometry)  # the name it had while experimental
-    if geometry not in GEOMETRY_MODES:
-        raise RelposeError(f"--geometry must be one of {', '.join(GEOMETRY_MODES)}, "
-                           f"got {geometry!r}")
+    opts = SolveOptions(method=method, seed=seed, iterations=iterations, samples=samples,
+                        faithful=faithful, grid_level=grid_level, coarse_level=coarse_level,
+                        geometry=geometry).validate()
+    _check_scalars(distance, focal)
     if register is not None and geometry == "only":
         raise RelposeError("--geometry only cannot be combined with --register")
     box = check_mode(box)
@@ -313,23 +284,15 @@ def command(
         images = to_tensor([c.image for c in crops])
         widths = [c.width for c in crops]
         heights = [c.height for c in crops]
-        dense = _dense_votes(crops, images, prior) if votes and model is not None else None
-        solve_opts = {"method": method, "seed": seed, "iterations": iterations,
-                      "samples": samples, "faithful": faithful, "level": grid_level,
-                      "votes": dense}
-        if coarse_level is not None:
-            solve_opts["coarse_level"] = None if coarse_level == grid_level else coarse_level
         if colmap_job is not None and geometry == "auto":
-            scorer = build_scorer(model, images, faithful, grid_level,
-                                  solve_opts.get("coarse_level", -1), progress=bar, votes=dense)
+            scorer = build_scorer(model, images, opts, progress=bar)
             recon = colmap_job.result()
-            res = colmap_hybrid_rotations(model, images, recon, progress=bar, scorer=scorer,
-                                          **solve_opts)
+            res = colmap_hybrid_rotations(model, images, recon, opts, progress=bar, scorer=scorer)
         elif colmap_job is not None:
             recon = colmap_job.result()
             res = colmap_only_rotations(recon, len(photo_set))
         elif old is None:
-            res = estimate_rotations(model, images, progress=bar, **solve_opts)
+            res = estimate_rotations(model, images, opts, progress=bar)
         else:
             index = {n: k for k, n in enumerate(photo_set.names)}
             missing = [n for n in old.names if n not in index]
@@ -338,14 +301,10 @@ def command(
                     f"{register} has a camera for {missing[0]}, which is not in {folder}"
                 )
             fixed = {index[n]: torch.as_tensor(old.R[k]) for k, n in enumerate(old.names)}
-            res = register_rotations(
-                model, images, fixed, seed=seed,
-                samples=2000 if samples is None else samples, progress=bar, votes=dense,
-            )
+            res = register_rotations(model, images, fixed, opts, progress=bar)
             res.settings["geometry"] = "off"  # registration uses the learned energies only
     focal_px, focal_source = _final_focal(photo_set, recon, prior, focal_source)
     res.settings["focal_source"] = focal_source
-    res.settings["dense_votes"] = dense is not None
     meta = {"model": model_id(model) if model is not None else None, "solver": res.settings}
     cams = Cameras.object_facing(
         photo_set.names, res.rotations, widths, heights, distance=distance, focal=focal_px,

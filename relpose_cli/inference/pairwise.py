@@ -23,9 +23,8 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from relpose_cli.geometry.so3_grid import healpix_grid
-from relpose_cli.inference.scorer import TableScorer
+from relpose_cli.inference.scorer import PairTerm, TableScorer
 from relpose_cli.inference.solvers.modes import top_modes
-from relpose_cli.model.dense_votes import DenseVotes
 
 ProgressFn = Callable[[int, int], None]
 MAX_BATCH = 1 << 16  # (pair, rotation) elements per MLP call: bounds memory to ~100 MB
@@ -181,14 +180,14 @@ def compute_table(
     top_cells: int = 32,
     grid: Tensor | None = None,
     progress: ProgressFn | None = None,
-    votes: DenseVotes | None = None,
+    pair_term: PairTerm | None = None,
 ) -> PairwiseTable:
     """Energies of every ordered pair on the level-`level` HEALPix grid (or `grid`).
 
     With `coarse_level` < level, only the full coarse grid plus the children of each pair's
     `top_cells` best cells at every finer level are evaluated; other fine cells copy their
-    parent's energy. `votes` adds the dense-vote term, with its spread widened on the coarse
-    grid to the grid's spacing (2x a level), where the nearest cell to a rotation is far off.
+    parent's energy. `pair_term` adds its energies, blurred on the coarse grid to the grid's
+    spacing (2x a level), where the nearest cell to a rotation is far off.
     """
     n = features.shape[0]
     pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
@@ -227,8 +226,8 @@ def compute_table(
     allp = torch.arange(len(pairs))
     with torch.no_grad():
         E = run(allp, levels[0], levels[0])  # (P, G0)
-        if votes is not None:
-            E = E + votes.terms(ii, jj, levels[0], blur=2 ** (len(levels) - 1))
+        if pair_term is not None:
+            E = E + pair_term.terms(ii, jj, levels[0], blur=2 ** (len(levels) - 1))
         for coarse, fine in zip(levels[:-1], levels[1:], strict=False):
             children, parent = _children(coarse, fine)
             top = E.topk(min(top_cells, E.shape[1]), -1).indices  # (P, T)
@@ -248,8 +247,8 @@ def compute_table(
                         progress(min(done, total), total)
             else:
                 E[allp[:, None], idx] = run(allp, fine, fine[idx])
-            if votes is not None:
-                E[allp[:, None], idx] += votes.terms(ii, jj, fine[idx])
+            if pair_term is not None:
+                E[allp[:, None], idx] += pair_term.terms(ii, jj, fine[idx])
     if progress is not None:
         progress(total, total)
     energies = torch.zeros(n, n, E.shape[1], dtype=torch.float32)
@@ -266,10 +265,10 @@ class ModelScorer:
     """
 
     def __init__(self, model, features: Tensor, table: PairwiseTable | None = None,
-                 votes: DenseVotes | None = None) -> None:
+                 pair_term: PairTerm | None = None) -> None:
         self.model = model
         self.features = features
-        self.votes = votes
+        self.pair_term = pair_term
         self.n = features.shape[0]
         self.evaluations = 0
         self._pe = None
@@ -302,8 +301,8 @@ class ModelScorer:
                 e = self.model.pair_energies(self._pe[i, j], chunk)
             else:
                 e = self.model.energies(self.features[i], self.features[j], chunk)
-            if self.votes is not None:
-                e = e + self.votes.terms(i, j, chunk)
+            if self.pair_term is not None:
+                e = e + self.pair_term.terms(i, j, chunk)
             out.append(e)
         self.evaluations += P * Q
         return torch.cat(out, 1).double()

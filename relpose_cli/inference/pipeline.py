@@ -16,9 +16,7 @@ reconstruction alone.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,14 +25,15 @@ from torch import Tensor
 
 from relpose_cli.errors import RelposeError
 from relpose_cli.inference import learned_check
+from relpose_cli.inference.options import SolveOptions
 from relpose_cli.inference.pairwise import (
     ModelScorer,
     PairwiseTable,
     compute_table,
     encode_images,
 )
+from relpose_cli.inference.scorer import PairTerm
 from relpose_cli.inference.solvers import (
-    METHODS,
     coordinate_ascent,
     gradient_ascent,
     mst,
@@ -49,16 +48,6 @@ from relpose_cli.inference.solvers.base import (
     regauge,
 )
 from relpose_cli.log import logger
-from relpose_cli.model.dense_votes import (
-    BUNDLED_HEADS,
-    DenseVotes,
-    build_votes,
-    describe,
-    load_heads,
-)
-
-FAST_TABLE = {"level": 3, "coarse_level": 1, "top_cells": 32}
-FAITHFUL_TABLE = {"level": 3, "coarse_level": None, "top_cells": 0}
 
 
 @dataclass
@@ -87,121 +76,67 @@ def _task(progress, description: str) -> ProgressFn | None:
 def build_scorer(
     model,
     images: Tensor,
-    faithful: bool = False,
-    level: int | None = None,
-    coarse_level: int | None = -1,
-    top_cells: int | None = None,
+    opts: SolveOptions = SolveOptions(),
     progress=None,
-    votes: DenseVotes | None = None,
+    pair_term: PairTerm | None = None,
 ) -> ModelScorer:
-    """Features once per image, then the pairwise table; returns the model-backed scorer.
-
-    level / coarse_level / top_cells override the table settings (coarse_level None = full grid).
-    votes: the dense-vote term (`dense_votes_for`), added to the model's energies everywhere.
-    """
+    """Features once per image, then the pairwise table (`opts.table()`); returns the
+    model-backed scorer. pair_term: an extra energy added to the model's everywhere."""
     if images.ndim != 4 or images.shape[0] < 2:
         raise RelposeError(f"need at least 2 images (N, 3, S, S), got shape {tuple(images.shape)}")
-    table_cfg = dict(FAITHFUL_TABLE if faithful else FAST_TABLE)
-    if level is not None:
-        table_cfg["level"] = level
-    if coarse_level != -1:
-        table_cfg["coarse_level"] = coarse_level
-    if top_cells is not None:
-        table_cfg["top_cells"] = top_cells
     with torch.no_grad():
         feats = encode_images(model, images, progress=_task(progress, "features"))
-        table = compute_table(model, feats, progress=_task(progress, "pairs"), votes=votes,
-                              **table_cfg)
-    return ModelScorer(model, feats, table, votes)
-
-
-def dense_votes_for(images: Tensor, intrinsics: np.ndarray, heads: Path | None = None,
-                    **options) -> DenseVotes:
-    """The dense-vote term of crops (N, 3, S, S) with crop intrinsics (N, 3, 3), from the heads
-    bundle `heads` (default the bundled one); options go to `build_votes` (weight, confidence,
-    max_matches)."""
-    heads, backbone = dense_models(heads)
-    desc, obj = describe(heads, backbone, images)
-    return build_votes(desc, obj, intrinsics, images.shape[-1], **options)
-
-
-@functools.lru_cache(maxsize=2)
-def dense_models(path: Path | None = None):
-    """The dense heads of a bundle (default the bundled one) and the ImageNet backbone their
-    hypercolumns come from."""
-    from relpose_cli.model.backbone import EfficientNetLite0
-
-    return load_heads(path or BUNDLED_HEADS), EfficientNetLite0(pretrained=True).eval()
+        table = compute_table(model, feats, progress=_task(progress, "pairs"),
+                              pair_term=pair_term, **opts.table())
+    return ModelScorer(model, feats, table, pair_term)
 
 
 def estimate_rotations(
     model,
     images: Tensor,
-    method: str = "coordinate-ascent",
-    seed: int = 0,
-    iterations: int | None = None,
-    samples: int | None = None,
-    faithful: bool = False,
+    opts: SolveOptions = SolveOptions(),
     progress=None,
-    level: int | None = None,
-    coarse_level: int | None = -1,
-    top_cells: int | None = None,
-    votes: DenseVotes | None = None,
+    pair_term: PairTerm | None = None,
 ) -> SolveResult:
-    """Rotations of N images (N, 3, S, S) by `method` (one of METHODS).
-
-    iterations: coordinate-ascent steps (faithful, default 200) / max sweeps (fast, default 10) /
-    gradient-ascent Adam steps (default 200). samples: uniform candidates per step (faithful
-    default 250,000; fast default 0). progress: a Rich Progress (tasks features, pairs,
-    iterations) or None. level / coarse_level / top_cells / votes: see `build_scorer`.
-    """
-    if method not in METHODS:
-        raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    scorer = build_scorer(model, images, faithful, level, coarse_level, top_cells, progress, votes)
-    return solve_on(scorer, method, seed, iterations, samples, faithful, progress)
+    """Rotations of N images (N, 3, S, S) by `opts.method` (learned only). progress: a Rich
+    Progress (tasks features, pairs, iterations) or None."""
+    opts.validate()
+    return solve_on(build_scorer(model, images, opts, progress, pair_term), opts, progress)
 
 
-def solve_on(
-    scorer: ModelScorer,
-    method: str = "coordinate-ascent",
-    seed: int = 0,
-    iterations: int | None = None,
-    samples: int | None = None,
-    faithful: bool = False,
-    progress=None,
-) -> SolveResult:
+def solve_on(scorer: ModelScorer, opts: SolveOptions = SolveOptions(),
+             progress=None) -> SolveResult:
     """`estimate_rotations` on a scorer that is already built."""
-    gen = torch.Generator().manual_seed(seed)
-    if method == "sequential":
+    gen = torch.Generator().manual_seed(opts.seed)
+    if opts.method == "sequential":
         res = sequential(scorer)
-    elif method == "mst":
+    elif opts.method == "mst":
         res = mst(scorer)
-    elif method == "coordinate-ascent":
+    elif opts.method == "coordinate-ascent":
         init = mst(scorer).rotations
         res = coordinate_ascent(
-            scorer, init, gen, faithful=faithful, iterations=iterations, samples=samples,
-            progress=_task(progress, "iterations"),
+            scorer, init, gen, faithful=opts.faithful, iterations=opts.iterations,
+            samples=opts.samples, progress=_task(progress, "iterations"),
         )
     else:
         init = mst(scorer).rotations
         res = gradient_ascent(
-            scorer, init, iterations=200 if iterations is None else iterations,
+            scorer, init, iterations=200 if opts.iterations is None else opts.iterations,
             progress=_task(progress, "iterations"),
         )
-    settings = _settings(scorer, method, faithful, seed, iterations, samples)
-    return SolveResult(res.rotations, res.confidence, res.history, scorer.table, settings)
+    return SolveResult(res.rotations, res.confidence, res.history, scorer.table,
+                       _settings(scorer, opts))
 
 
-def _settings(scorer: ModelScorer, method: str, faithful: bool, seed: int,
-              iterations: int | None, samples: int | None) -> dict:
+def _settings(scorer: ModelScorer, opts: SolveOptions) -> dict:
     """The solver settings a SolveResult reports (cams.json's `solver`)."""
     table = scorer.table
     return {
-        "method": method,
-        "faithful": faithful,
-        "seed": seed,
-        "iterations": iterations,
-        "samples": samples,
+        "method": opts.method,
+        "faithful": opts.faithful,
+        "seed": opts.seed,
+        "iterations": opts.iterations,
+        "samples": opts.samples,
         "evaluations": table.evaluations + int(getattr(scorer, "evaluations", 0)),
         "grid_level": _level_of(table.grid.shape[0]),
         "geometry": "off",
@@ -219,21 +154,22 @@ def register_rotations(
     model,
     images: Tensor,
     fixed: dict[int, Tensor],
-    seed: int = 0,
-    samples: int = 2000,
+    opts: SolveOptions = SolveOptions(),
     progress=None,
-    votes: DenseVotes | None = None,
+    pair_term: PairTerm | None = None,
 ) -> SolveResult:
-    """Add cameras for the images not in `fixed` (index -> (3, 3) R_cam_from_world), old kept."""
-    scorer = build_scorer(model, images, progress=progress, votes=votes)
+    """Add cameras for the images not in `fixed` (index -> (3, 3) R_cam_from_world), old kept.
+    The table is the fast default one; opts.samples candidates a camera (default 2,000)."""
+    scorer = build_scorer(model, images, progress=progress, pair_term=pair_term)
     new = [k for k in range(images.shape[0]) if k not in fixed]
     if not new:
         raise RelposeError("no new images to register: every image already has a camera")
-    gen = torch.Generator().manual_seed(seed)
+    samples = 2000 if opts.samples is None else opts.samples
+    gen = torch.Generator().manual_seed(opts.seed)
     R = register(scorer, fixed, new, gen, samples=samples)
     with torch.no_grad():
         history = [float(joint_score(scorer, R))]
-    settings = {"method": "register", "seed": seed, "samples": samples, "new": new}
+    settings = {"method": "register", "seed": opts.seed, "samples": samples, "new": new}
     return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)
 
 
@@ -254,41 +190,32 @@ def colmap_hybrid_rotations(
     model,
     images: Tensor,
     recon,
-    seed: int = 0,
+    opts: SolveOptions = SolveOptions(),
     progress=None,
-    method: str = "coordinate-ascent",
-    iterations: int | None = None,
-    samples: int | None = None,
-    faithful: bool = False,
     scorer: ModelScorer | None = None,
-    check: bool = True,
-    votes: DenseVotes | None = None,
-    **table_opts,
+    pair_term: PairTerm | None = None,
 ) -> SolveResult:
     """Hybrid v2 (`relpose solve`'s default): COLMAP's cameras kept, the learned energies place
-    the rest. scorer: the images' `build_scorer` when it is already built (table_opts and votes
-    unused).
-    check: first drop the cameras the learned model contradicts (`learned_check`); they are
+    the rest. scorer: the images' `build_scorer` when it is already built (pair_term unused).
+    opts.check: first drop the cameras the learned model contradicts (`learned_check`); they are
     placed like unregistered ones.
 
     recon: a `colmap_engine.Reconstruction` of the same N images. The learned solve is
-    `estimate_rotations` with the same arguments; with fewer than MIN_REGISTERED registered
+    `estimate_rotations` with the same options; with fewer than MIN_REGISTERED registered
     images it is the result, bit for bit. Otherwise the learned solution is rotated onto
     COLMAP's frame (the rotation that best maps its registered cameras onto COLMAP's), those
     cameras are replaced by COLMAP's, and coordinate ascent moves only the others against all
     pairs. Starting from the joint solution, rather than adding the other cameras one by one to
     the registered ones, keeps what the pairs among the unregistered images say.
     """
-    if method not in METHODS:
-        raise RelposeError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    opts.validate()
     n = images.shape[0]
     if scorer is None:
-        scorer = build_scorer(model, images, faithful, progress=progress, votes=votes,
-                              **table_opts)
+        scorer = build_scorer(model, images, opts, progress, pair_term)
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
     contradicted = (learned_check.contradicted_cameras(scorer, registered)
-                    if check and len(registered) >= MIN_REGISTERED else [])
+                    if opts.check and len(registered) >= MIN_REGISTERED else [])
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
              "colmap_registered": len(registered),
              "colmap_unsupported": len(recon.unsupported),  # registered, too little support
@@ -302,10 +229,10 @@ def colmap_hybrid_rotations(
                     len(registered) + len(contradicted), contradicted)
     new = [k for k in range(n) if k not in registered]
     if len(registered) < MIN_REGISTERED or new:
-        learned = solve_on(scorer, method, seed, iterations, samples, faithful, progress)
+        learned = solve_on(scorer, opts, progress)
         settings = learned.settings
     else:  # every image registered: the learned solve would be thrown away
-        settings = _settings(scorer, method, faithful, seed, iterations, samples)
+        settings = _settings(scorer, opts)
     if len(registered) < MIN_REGISTERED:
         learned.settings.update(extra, colmap_used=False)
         return learned
@@ -316,7 +243,7 @@ def colmap_hybrid_rotations(
         init = R_learned @ orthonormalise(sum(R_learned[k].T @ registered[k] for k in keys))
         for k in keys:
             init[k] = registered[k]
-        gen = torch.Generator().manual_seed(seed)
+        gen = torch.Generator().manual_seed(opts.seed)
         R = coordinate_ascent(scorer, init, gen, free=new,
                               progress=_task(progress, "placing")).rotations
     else:

@@ -23,6 +23,17 @@ class Scorer(Protocol):
         ...
 
 
+class PairTerm(Protocol):
+    """An energy added to the model's for every ordered pair (a prior, or another cue).
+
+    `terms(ii, jj, R, blur)`: energies (P, Q) float32 of pairs (ii[p], jj[p]) (P,) under
+    R_j_from_i, R (Q, 3, 3) shared by every pair or (P, Q, 3, 3). blur > 1 asks for a term
+    widened to a coarse grid's spacing (blur x the finest), where the nearest cell is far off.
+    """
+
+    def terms(self, ii: Tensor, jj: Tensor, R: Tensor, blur: float = 1.0) -> Tensor: ...
+
+
 class TableScorer:
     """Scorer backed by energies tabulated on a shared rotation set.
 

@@ -22,7 +22,6 @@ import numpy as np
 
 from relpose_cli.errors import RelposeError
 from relpose_cli.log import logger
-from relpose_cli.synthetic.procedural import ASYM_TEXTURES, random_color
 from relpose_cli.synthetic.render import (
     MODE_SOLID,
     MODE_TRIPLANAR,
@@ -31,6 +30,7 @@ from relpose_cli.synthetic.render import (
     RenderObject,
 )
 from relpose_cli.synthetic.spec import ObjectSpec
+from relpose_cli.synthetic.textures import ASYM_TEXTURES, random_color
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 ARCHIVES = ("ycb", "gso")

@@ -18,10 +18,13 @@ import cv2
 import numpy as np
 
 from relpose_cli.io import atomic_path, write_text_atomic
+from relpose_cli.synthetic.backgrounds import background
+from relpose_cli.synthetic.crops import Degrade, mask_box
 from relpose_cli.synthetic.objects import load_object
 from relpose_cli.synthetic.procedural import procedural_spec
 from relpose_cli.synthetic.render import Camera, Lights
-from relpose_cli.synthetic.sequences import Degrade, background, look_at_np, mask_box, render_frame
+from relpose_cli.synthetic.sequences import render_frame
+from relpose_cli.synthetic.viewpoints import look_at_np
 
 CONVENTION = "opencv world-to-camera: x_cam = R @ X_world + t"
 # (set name, procedural category, instance seed, number of views, rng seed)
