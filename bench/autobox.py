@@ -1,27 +1,46 @@
-"""Automatic object boxes (relpose_cli.data.autobox) against the boxes of real masks.
+"""Automatic object boxes (relpose_cli.data.autobox) against mask boxes, and what they do to
+the solve.
 
-For every photo set that has masks, the estimator runs on the images alone (as if there were no
-masks) and each box is compared with the mask's box (`mask_box`, threshold 0.4) by IoU. Prints
-per set and overall: median / mean IoU, the share of photos below IoU 0.4, guard fallbacks, and
-seconds per photo (decode included) with the machine's load average.
+Boxes: for every photo set that has masks, the estimator runs on the images alone (as if there
+were no masks) and each box is compared with the mask's box (`mask_box`, threshold 0.4) by IoU.
+Prints per set and overall: median / mean IoU, the share of photos below IoU 0.4, guard
+fallbacks, and seconds per photo (decode included) with the machine's load average.
+
+Solve (`--solve SET`): for each N and draw (uniform, then seeded random draws), a temporary
+folder gets symlinks to the chosen photos and cameras_gt.json; `relpose solve` runs with masks/
+(the mask boxes), with `--box auto` and with `--box whole`; Acc@15/30 over all ordered pairs,
+then mean and spread over the draws. `--jitters K` adds K rows of the mask boxes moved at random
+(side x 1 + N(0, 3 %), centre + N(0, 2.6 %) of the side): how much the solve moves with crops as
+good as the masks'. `--geometry off` scores the learned solve alone.
 
     python bench/autobox.py                       # the shared sets, default estimator
     python bench/autobox.py --variants            # also each ingredient on its own
+    python bench/autobox.py --solve ../shared/photos/posed/gold_cape --ns 5,10 --draws 8 --jitters 2
 """
 
 from __future__ import annotations
 
 import argparse
 import glob
+import json
 import os
+import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from typer.testing import CliRunner
 
-from relpose_cli.data import autobox
-from relpose_cli.data.folder import load_photo_set
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import link_set, machine_load  # noqa: E402
+
+from relpose_cli.cli.app import app  # noqa: E402
+from relpose_cli.data import autobox  # noqa: E402
+from relpose_cli.data.folder import load_photo_set  # noqa: E402
+from relpose_cli.data.sampling import draws  # noqa: E402
+from relpose_cli.inference.pipeline import pairwise_accuracy  # noqa: E402
 
 PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "photos"
 DEFAULT_SETS = (
@@ -96,7 +115,18 @@ def main() -> None:
     ap.add_argument("sets", nargs="*", default=DEFAULT_SETS, help="photo sets with masks/")
     ap.add_argument("--side", type=int, default=autobox.WORK_SIDE, help="working size (px)")
     ap.add_argument("--variants", action="store_true", help="also each ingredient alone")
+    ap.add_argument("--solve", type=Path, help="instead: solve accuracy by box source on this "
+                    "posed set (images/, masks/, cameras_gt.json)")
+    ap.add_argument("--ns", default="5,10", help="--solve: comma-separated N")
+    ap.add_argument("--draws", type=int, default=3, help="--solve: random draws besides uniform")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jitters", type=int, default=0,
+                    help="--solve: rows of randomly moved mask boxes")
+    ap.add_argument("--geometry", choices=("auto", "off"), default="auto")
     args = ap.parse_args()
+    if args.solve is not None:
+        solve_study(args)
+        return
 
     data = []
     for folder in args.sets:
@@ -133,6 +163,81 @@ def main() -> None:
                 n += len(ps)
                 vals.append(_ious(boxes, ps.boxes, ps.sizes))
             print(_row(name, np.concatenate(vals), "-", t / n))
+
+
+SOLVE_MODES = ("masks", "auto", "whole")
+JITTER_SCALE, JITTER_SHIFT = 0.03, 0.026
+
+
+def _jittered(box, size: tuple[int, int], rng: np.random.Generator) -> list[float]:
+    """A box moved and scaled at random (see the module's docstring), clipped to the photo."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    w, h = x2 - x1, y2 - y1
+    s = 1 + rng.normal(0, JITTER_SCALE)
+    cx = (x1 + x2) / 2 + rng.normal(0, JITTER_SHIFT) * w
+    cy = (y1 + y2) / 2 + rng.normal(0, JITTER_SHIFT) * h
+    w, h = w * s, h * s
+    return [max(0.0, cx - w / 2), max(0.0, cy - h / 2), min(size[0], cx + w / 2),
+            min(size[1], cy + h / 2)]
+
+
+def _solve(folder: Path, mode: str, gt: dict, geometry: str = "auto") -> dict[float, float]:
+    """Run `relpose solve` on folder and score its cams.json against the ground truth."""
+    out = folder / "cams.json"
+    args = ["solve", str(folder), "--out", str(out), "-q", "--geometry", geometry]
+    if mode in ("auto", "whole"):
+        args += ["--box", mode]
+    res = CliRunner().invoke(app, args)
+    if res.exit_code != 0:
+        raise SystemExit(f"solve failed on {folder} ({mode}): {res.output}")
+    doc = json.loads(out.read_text())
+    names = [im["name"] for im in doc["images"]]
+    R = np.array([im["R_cam_from_world"] for im in doc["images"]])
+    R_gt = np.stack([gt[n].R for n in names])
+    return pairwise_accuracy(R, R_gt)
+
+
+def solve_study(args: argparse.Namespace) -> None:
+    """Solve accuracy with mask, automatic and whole-image boxes (and moved mask boxes)."""
+    src = load_photo_set(args.solve, masks=args.solve / "masks")
+    gt = src.gt or {}
+    modes = SOLVE_MODES + tuple(f"jitter {k}" for k in range(args.jitters))
+    rows = []
+    print(machine_load() + "\n")
+    print("| N | draw | " + " | ".join(f"{m} Acc@15 / 30" for m in modes) + " |")
+    print("|---|---|" + "---|" * len(modes))
+    for n in (int(v) for v in args.ns.split(",")):
+        for label, idx in draws(len(src), n, args.draws, args.seed):
+            accs = {}
+            for k, mode in enumerate(modes):
+                with tempfile.TemporaryDirectory(prefix="relpose-autobox-") as tmp:
+                    folder = Path(tmp) / "set"
+                    link_set(src, idx, folder, with_masks=mode == "masks")
+                    if mode.startswith("jitter"):
+                        rng = np.random.default_rng([args.seed, n, int(idx.sum()), k])
+                        boxes = {src.paths[int(i)].name: _jittered(src.boxes[int(i)],
+                                                                   src.sizes[int(i)], rng)
+                                 for i in idx}
+                        (folder / "bboxes.json").write_text(json.dumps(boxes))
+                    t0 = time.perf_counter()
+                    accs[mode] = _solve(folder, mode, gt, args.geometry)
+                    accs[mode]["s"] = time.perf_counter() - t0
+            rows.append((n, accs))
+            print(f"| {n} | {label} | " + " | ".join(
+                f"{100 * accs[m][15.0]:.1f} / {100 * accs[m][30.0]:.1f}" for m in modes) + " |",
+                flush=True)
+    print("\nmean ± standard deviation over draws (Acc@30, %):\n")
+    moved = [m for m in modes if m.startswith("jitter")]
+    print("| N | draws | " + " | ".join(modes) + " | auto − masks | auto − whole |"
+          + "".join(f" {m} − masks |" for m in moved))
+    print("|---|---|" + "---|" * (len(modes) + 2 + len(moved)))
+    for n in sorted({r[0] for r in rows}):
+        a = {m: np.array([100 * r[1][m][30.0] for r in rows if r[0] == n]) for m in modes}
+        cells = [f"{a[m].mean():.1f} ± {a[m].std():.1f}" for m in modes]
+        d_mask, d_whole = (a["auto"] - a["masks"]).mean(), (a["auto"] - a["whole"]).mean()
+        print(f"| {n} | {len(a['auto'])} | " + " | ".join(cells)
+              + f" | {d_mask:+.1f} | {d_whole:+.1f} |"
+              + "".join(f" {(a[m] - a['masks']).mean():+.1f} |" for m in moved))
 
 
 if __name__ == "__main__":

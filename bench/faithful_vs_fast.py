@@ -33,8 +33,9 @@ import torch
 
 from relpose_cli.data.images import to_tensor
 from relpose_cli.data.sampling import uniform_indices
-from relpose_cli.eval import evaluate as ev
 from relpose_cli.eval import datasets, estimators
+from relpose_cli.eval import evaluate as ev
+from relpose_cli.inference.options import SolveOptions
 from relpose_cli.inference.pipeline import build_scorer
 from relpose_cli.inference.solvers import coordinate_ascent, mst
 from relpose_cli.inference.solvers.coordinate_ascent import FAITHFUL_ITERATIONS, FAITHFUL_SAMPLES
@@ -51,10 +52,11 @@ def run(args: argparse.Namespace) -> None:
     rows_path.parent.mkdir(parents=True, exist_ok=True)
     done = {(r["sequence"], r["n"], r["method"]) for r in read_rows([rows_path])}
     model = load_model(args.weights)
-    dataset = datasets.synthetic_dataset(args.objects, args.views, model.config.image_size, args.seed)
+    dataset = datasets.synthetic_dataset(args.objects, args.views, model.config.image_size,
+                                         args.seed)
     shard = ev.parse_shard(args.shard)
-    estimators = {FAST: estimators.model_estimator(model),
-                  FAITHFUL: estimators.model_estimator(model, samples=args.samples)}
+    methods = {FAST: estimators.model_estimator(model),
+               FAITHFUL: estimators.model_estimator(model, opts=SolveOptions(samples=args.samples))}
     seqs = ev.shard_sequences(dataset.sequences(), shard)
     if shard[0] == 0 and seqs:
         for n in args.ns:
@@ -62,7 +64,7 @@ def run(args: argparse.Namespace) -> None:
                 append(rows_path, [time_full_step(model, dataset, seqs[0], n, args.seed)])
     for seq in seqs:
         for n in args.ns:
-            for method, estimate in estimators.items():
+            for method, estimate in methods.items():
                 if (seq.name, n, method) in done:
                     continue
                 cfg = ev.EvalConfig(ns=(n,), sampling=args.sampling, methods=(method,),
@@ -83,7 +85,7 @@ def time_full_step(model, dataset, seq, n: int, seed: int) -> dict:
     images = to_tensor(list(crops))
     with torch.no_grad():
         start = time.perf_counter()
-        scorer = build_scorer(model, images, faithful=True)
+        scorer = build_scorer(model, images, SolveOptions(faithful=True))
         table = time.perf_counter() - start
         init = mst(scorer).rotations
         start = time.perf_counter()

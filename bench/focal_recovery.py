@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hybrid_v2 import cell_arguments, linked_cells  # noqa: E402
+from common import cell_arguments, linked_cells  # noqa: E402
 
 from relpose_cli.cli.solve_cmd import _final_focal  # noqa: E402
 from relpose_cli.data.folder import keypoint_region  # noqa: E402

@@ -29,13 +29,14 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hybrid_v2 import cell_arguments, linked_cells  # noqa: E402
+from common import cell_arguments, linked_cells  # noqa: E402
 
 from relpose_cli.data.folder import keypoint_region, load_crops  # noqa: E402
 from relpose_cli.data.images import to_tensor  # noqa: E402
 from relpose_cli.eval.metrics import rotation_errors  # noqa: E402
 from relpose_cli.inference import learned_check  # noqa: E402
 from relpose_cli.inference.colmap_engine import reconstruct  # noqa: E402
+from relpose_cli.inference.options import SolveOptions  # noqa: E402
 from relpose_cli.inference.pipeline import (  # noqa: E402
     build_scorer,
     colmap_hybrid_rotations,
@@ -71,7 +72,8 @@ def run_cell(model, ps, thresholds: list[float], default: float) -> dict:
     row = {"n": len(ps), "kept": keys, "right edges": _spread(right),
            "wrong edges": _spread(wrong), "learned": pairwise_accuracy(learned, R_gt)[30.0]}
     with torch.no_grad():
-        plain = colmap_hybrid_rotations(model, images, recon, scorer=scorer, check=False)
+        plain = colmap_hybrid_rotations(model, images, recon, SolveOptions(check=False),
+                                        scorer=scorer)
         row["hybrid"] = pairwise_accuracy(plain.rotations.numpy(), R_gt)[30.0]
         best = float(joint_score(scorer, torch.as_tensor(learned).double()))
 

@@ -28,6 +28,7 @@ import torch
 
 from relpose_cli.eval.metrics import accuracy, relative_rotation_errors
 from relpose_cli.geometry.rotations import axis_angle_to_matrix, random_rotations
+from relpose_cli.inference.options import SolveOptions
 from relpose_cli.inference.pipeline import build_scorer
 from relpose_cli.inference.solvers import coordinate_ascent, mst, sequential
 
@@ -79,7 +80,7 @@ def run(model, images, R_gt, args, seed):
         slow = None
     else:
         t0 = time.perf_counter()
-        slow = build_scorer(model, images, faithful=True)
+        slow = build_scorer(model, images, SolveOptions(faithful=True))
     t_full_table = time.perf_counter() - t0
 
     def acc(R):
