@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from relpose_cli.synthetic import procedural
-from relpose_cli.synthetic.cache import ShardDataset, iter_cache
 from relpose_cli.synthetic.crops import crop_resize, jitter_box, mask_box
 from relpose_cli.synthetic.objects import list_objects
 from relpose_cli.synthetic.procedural import CATEGORIES, build, procedural_spec
@@ -128,12 +127,9 @@ def test_build_cache_roundtrip_and_resume(tmp_path) -> None:
         assert z["images"].shape == (2, 2, 32, 32, 3) and z["images"].dtype == np.uint8
         assert z["rotations"].shape == (2, 2, 3, 3) and z["rotations"].dtype == np.float32
         assert len(z["names"]) == len(z["categories"]) == len(z["symmetry"]) == 2
-    ds = ShardDataset(tmp_path / "c")
-    assert len(ds) == 3
-    im, R = ds[2]
-    assert im.shape == (2, 32, 32, 3)
-    _check_rotations(R.astype(np.float64))
-    assert sum(1 for _ in iter_cache(tmp_path / "c")) == 3
+    with np.load(paths[1]) as z:
+        assert z["images"].shape[0] == 1
+        _check_rotations(z["rotations"].astype(np.float64))
     # reproducible from the seed
     build_cache(tmp_path / "d", **kw)
     with np.load(tmp_path / "d" / "shard_00001.npz") as z1, np.load(paths[1]) as z0:

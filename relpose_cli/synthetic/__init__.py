@@ -11,7 +11,6 @@
     backgrounds.py      plain, gradient, noise and photo backgrounds; the ground shadow
     crops.py            the inference crop of a render and camera-like degradations
     sequences.py        multi-view sequences; the cache writer (`python -m ...sequences`)
-    cache.py            the cache read back (stream or torch Dataset)
     samples.py          the `sample_images/` sets
 
 Readers of user input (photo folders, CO3D, crops, frame sampling) live in `relpose_cli.data`.

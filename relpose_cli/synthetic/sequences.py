@@ -8,7 +8,7 @@ degradations (`crops`). Rotations are OpenCV R_cam_from_world of the full-frame 
 is a 2D operation on the image and does not change them.
 
 `list_objects` splits objects reproducibly (rule in its docstring); `build_cache` writes
-`.npz` shards so training never re-renders; `cache.ShardDataset` / `cache.iter_cache` read them.
+`.npz` shards so training never re-renders (`train.data.load_render_cache` reads them).
 
 CLI: `python -m relpose_cli.synthetic.sequences --out cache/train --split train --sequences 2000`.
 """
