@@ -39,3 +39,28 @@ def test_cameras_gt_consistent(folder: Path) -> None:
         x1, y1, x2, y2 = boxes[path.name]
         assert x1 < u < x2 and y1 < v < y2
         assert 0 <= x1 < x2 <= f["width"] and 0 <= y1 < y2 <= f["height"]
+
+
+REFERENCE = Path(__file__).resolve().parent / "data" / "sample_cameras.json"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["mug", "robot", "toy_car"])
+def test_solve_gives_the_recorded_cameras(tmp_path: Path, name: str) -> None:
+    """`relpose solve` with its defaults gives the cameras recorded before the package was
+    refactored (tests/data/sample_cameras.json, commit 35b1f8e): a refactor must not move them.
+    The tolerance only absorbs last-bit differences of floating-point libraries."""
+    from typer.testing import CliRunner
+
+    from relpose_cli.cli.app import app
+
+    out = tmp_path / "cams.json"
+    res = CliRunner().invoke(app, ["solve", str(ROOT / name), "--out", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    got = json.loads(out.read_text())["images"]
+    want = json.loads(REFERENCE.read_text())["sets"][name]
+    assert [g["name"] for g in got] == [w["name"] for w in want]
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g["R_cam_from_world"], w["R_cam_from_world"], atol=1e-7)
+        np.testing.assert_allclose(g["t"], w["t"], atol=1e-9)
+        np.testing.assert_allclose(g["focal"], w["focal"], rtol=1e-9)

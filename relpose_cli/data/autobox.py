@@ -4,7 +4,7 @@ Why: the network sees a square crop around the object; without a box the whole p
 and on real photos that costs much accuracy. Everything here runs offline on a CPU, on a small
 working copy of each photo (WORK_SIDE px on the longer side, decoded at reduced scale).
 
-How (measured in bench/autobox.py, RESULTS.md "Automatic object boxes"):
+How (measured in bench/autobox.py, RESULTS.md "Automatic boxes"):
 1. Per photo, OpenCV GrabCut started from a centred rectangle (RECT_MARGIN from each border):
    good when the object is clearly inside the frame.
 2. The set's consensus: in an object-centred capture the object stays near the centre of every

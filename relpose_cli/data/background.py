@@ -2,9 +2,9 @@
 
 On a turntable the camera and the room stay put while the object turns: features off the
 object then say "nothing moved", so geometry must use the object's masks only
-(`bench/turntable_still.py`). When the camera walks around the object, the background moves with
+(docs/experiments.md, "turntable in front of a still room"). When the camera walks around the object, the background moves with
 the object's rotation and its features help: on `posed/gold_cape` (N = 20) geometry inside the
-crop boxes reached Acc@30 1.00 against 0.63 inside the shrunk masks (docs/turntable_still.md).
+crop boxes reached Acc@30 1.00 against 0.63 inside the shrunk masks (docs/experiments.md).
 The test: the normalised cross-correlation of two photos' grey 64-px copies over the pixels
 outside both object boxes, median over all pairs. It was 1.00 on still-background renders and
 0.01–0.69 on the walk-around sets (gold_cape, the CO3D frames).
