@@ -2,7 +2,7 @@
 
 On a turntable the camera and the room stay put while the object turns: features off the
 object then say "nothing moved", so geometry must use the object's masks only
-(docs/experiments.md, "turntable in front of a still room"). When the camera walks around the object, the background moves with
+(docs/experiments.md, "Object-only features on a still background"). When the camera walks around the object, the background moves with
 the object's rotation and its features help: on `posed/gold_cape` (N = 20) geometry inside the
 crop boxes reached Acc@30 1.00 against 0.63 inside the shrunk masks (docs/experiments.md).
 The test: the normalised cross-correlation of two photos' grey 64-px copies over the pixels
