@@ -23,9 +23,6 @@ class ModelConfig:
         "pytorch3d-row": the official R1ᵀR2 of raw CO3D rotations (= F R_1_from_2 F).
     warp: add the sphere-proxy warp energy (`model/warp.py`): the mean similarity between each
         cell of image 1's map and the cell of image 2's map it lands on under the rotation.
-    frame: add the frame energy (`RelPoseModel.frame_axes`): each image predicts three axes of
-        the object from its features, and R scores by how well it carries one image's
-        axes onto the other's. A bilinear term in R that the MLP would have to approximate.
     trainable_from: index of the first EfficientNet block that is fine-tuned; earlier blocks are
         frozen (their activations can be cached during training).
     """
@@ -40,13 +37,21 @@ class ModelConfig:
     rotation_input: str = "opencv"
     trainable_from: int = 11
     warp: bool = False
-    frame: bool = False
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
+        """Checkpoint config fields -> ModelConfig. Checkpoints of the frame-energy experiment
+        (removed; docs/experiments.md) store `frame`: false is the same architecture and is
+        dropped, true is an architecture this version no longer builds."""
+        d = dict(d)
+        if d.pop("frame", False):
+            raise RelposeError(
+                "checkpoint uses the frame energy (frame: true), which this version no longer "
+                "has; load it with a version before its removal"
+            )
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
@@ -56,7 +61,6 @@ class ModelConfig:
 
 PRESETS: dict[str, ModelConfig] = {
     "lite0-synthetic": ModelConfig(warp=True),
-    "lite0-synthetic-frame": ModelConfig(warp=True, frame=True),
     "paper": ModelConfig(
         backbone="resnet50-aa", image_size=224, pair_encoder="concat", rotation_input="opencv"
     ),

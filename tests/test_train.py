@@ -158,22 +158,26 @@ def test_train_missing_data_is_one_line_error(tmp_path):
     assert res.exit_code == 2 and "not found" in res.output and "Traceback" not in res.output
 
 
-def test_up_supervised_frame_run_logs_its_up_error(tiny_cache, tmp_path):
-    out = tmp_path / "up"
-    _run(*_train_args(tiny_cache, out, 2), "--preset", "lite0-synthetic-frame", "--up-weight", "1")
-    assert read_checkpoint(out / "last.pt")["config"]["frame"]
-    rows = list(csv.DictReader(open(out / "log.csv")))
-    assert float(rows[-1]["val_up_err"]) >= 0
+def test_frame_checkpoints_load_without_frame_and_refuse_it(tmp_path):
+    """Checkpoints of the removed frame experiment: frame false is dropped, true is refused."""
+    from relpose_cli.config import ModelConfig
+    from relpose_cli.errors import RelposeError
+
+    model = tiny_model()
+    base = model.config.to_dict()
+    assert ModelConfig.from_dict({**base, "frame": False}) == model.config
+    with pytest.raises(RelposeError, match="frame energy"):
+        ModelConfig.from_dict({**base, "frame": True})
 
 
-def test_up_weight_without_the_frame_energy_is_one_line_error(tiny_cache, tmp_path):
+def test_removed_experiment_options_are_gone():
     from typer.testing import CliRunner
 
     from relpose_cli.cli.app import app
 
-    res = CliRunner().invoke(app, _train_args(tiny_cache, tmp_path / "x", 2) + ["--up-weight", "1"])
-    assert res.exit_code == 2 and "--up-weight needs" in res.output
-    assert not (tmp_path / "x").exists()
+    res = CliRunner().invoke(app, ["train", "--help"], env={"COLUMNS": "200"})
+    for opt in ("--up-weight", "--dense-weight", "lite0-synthetic-frame"):
+        assert opt not in res.output
 
 
 def test_regression_baseline_trains_and_loads(tiny_cache, tmp_path):

@@ -27,8 +27,7 @@ def command(
         str,
         typer.Option(
             "--preset",
-            help="Architecture preset: lite0-synthetic, lite0-synthetic-frame (adds the frame "
-            "energy) or paper.",
+            help="Architecture preset: lite0-synthetic or paper.",
         ),
     ] = "lite0-synthetic",
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 20000,
@@ -92,21 +91,6 @@ def command(
     tiny: Annotated[
         bool, typer.Option(help="Tiny random model without pretrained weights (smoke tests).")
     ] = False,
-    up_weight: Annotated[
-        float,
-        typer.Option(
-            help="With the frame energy: weight of a loss that aligns each image's third frame "
-            "axis with the object's up axis (+Z of the render's world; renders only, not CO3D)."
-        ),
-    ] = 0.0,
-    dense_weight: Annotated[
-        float,
-        typer.Option(
-            help="Weight of a dense loss on the spatial maps the warp term compares: each map "
-            "cell must pick the cell of the other view that sees its surface point (labels from "
-            "the render's depth: caches rendered with --depth only)."
-        ),
-    ] = 0.0,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -127,7 +111,7 @@ def command(
     )
     cfg_model: ModelConfig = preset(preset_name)
     if tiny:
-        cfg_model = ModelConfig(image_size=32, spatial_channels=8, hidden=32, frame=cfg_model.frame)
+        cfg_model = ModelConfig(image_size=32, spatial_channels=8, hidden=32)
     overrides = {
         k: v
         for k, v in {"trainable_from": trainable_from, "image_size": image_size}.items()
@@ -137,10 +121,6 @@ def command(
         cfg_model = ModelConfig(**{**cfg_model.to_dict(), **overrides})
     if model_kind not in ("relpose", "regression"):
         raise RelposeError(f"--model must be relpose or regression, got {model_kind!r}")
-    if up_weight and (model_kind != "relpose" or not cfg_model.frame):
-        raise RelposeError("--up-weight needs the frame energy (--preset lite0-synthetic-frame)")
-    if dense_weight and (model_kind != "relpose" or cfg_model.pair_encoder != "corr"):
-        raise RelposeError("--dense-weight needs the energy model's spatial maps (lite0 presets)")
     if model_kind == "regression":
         from relpose_cli.model.regression import RegressionConfig, build_regression_model
 
@@ -156,8 +136,7 @@ def command(
             fresh = init_from(model, init)
             if fresh and rank == 0:
                 console.print(f"--init: new in this architecture: {', '.join(fresh)}")
-    cells = model.map_size if dense_weight else None
-    bank = load_render_cache(data, max_sequences, cells)
+    bank = load_render_cache(data, max_sequences)
     if world > 1:  # each rank trains on its own slice of the sequences
         bank = bank.subset(range(rank, bank.num_sequences, world))
     val = load_render_cache(val_data) if val_data else None
@@ -175,8 +154,6 @@ def command(
         val_pairs=val_pairs,
         ckpt_every=ckpt_every,
         time_limit_min=time_limit,
-        up_weight=up_weight,
-        dense_weight=dense_weight,
         seed=seed,
     )
     meta = {

@@ -52,14 +52,6 @@ class RelPoseModel(nn.Module):
             if config.pair_encoder != "corr":
                 raise ValueError("the warp energy needs pair_encoder='corr'")
             self.warp_scale = nn.Parameter(torch.tensor(10.0))
-        if config.frame:
-            if config.pair_encoder != "corr":
-                raise ValueError("the frame energy needs pair_encoder='corr'")
-            self.frame_head = nn.Sequential(
-                nn.Linear(c + config.spatial_channels * self.map_size**2, config.hidden),
-                nn.LeakyReLU(),
-                nn.Linear(config.hidden, 9),
-            )
 
     # -- images -> features ------------------------------------------------------------------
     def features_from_map(self, fmap: Tensor) -> Tensor:
@@ -79,8 +71,7 @@ class RelPoseModel(nn.Module):
         """(P, D) features of images i and j -> (P, E) pair half of the energy.
 
         E = hidden (the first-layer pair half), followed with the warp energy by the
-        hw·hw correlation of the two maps, and with the frame energy by the flattened 3 × 3
-        matrix A_j A_iᵀ of the two images' predicted axes (`frame_axes`).
+        hw·hw correlation of the two maps.
         """
         if self.config.pair_encoder == "concat":
             return self.head.embed_feature(torch.cat([feat_i, feat_j], -1))
@@ -91,34 +82,18 @@ class RelPoseModel(nn.Module):
         parts = [self.head.embed_feature(torch.cat([gi, gj, corr], -1))]
         if self.config.warp:
             parts.append(corr)
-        if self.config.frame:
-            Ai, Aj = self.frame_axes(feat_i), self.frame_axes(feat_j)
-            parts.append((Aj @ Ai.transpose(-1, -2)).flatten(1))
         return torch.cat(parts, -1)
 
     def spatial_maps(self, feat: Tensor) -> Tensor:
         """Per-image features (P, D) of the corr encoder -> their (P, c', h·w) unit columns."""
         return feat[:, self.backbone.out_channels :].reshape(len(feat), -1, self.map_size**2)
 
-    def frame_axes(self, feat: Tensor) -> Tensor:
-        """Per-image features (P, D) -> (P, 3, 3): three axes of the object, in camera
-        coordinates, as columns whose lengths are the confidence in each. The spatial map is
-        part of the input because the pooled feature alone barely encodes orientation.
-
-        The frame energy of R_j_from_i is tr(Rᵀ A_j A_iᵀ) = Σ_k (R a_ik) · a_jk: large when R
-        carries image i's axes onto image j's, a matrix-Fisher term on SO(3). By default only
-        their relative rotation is supervised, so they may settle in any frame that is
-        consistent across views of an object (for a symmetric object, e.g., only its axis);
-        `relpose train --up-weight` also ties the third axis to the object's up axis.
-        """
-        return self.frame_head(feat).view(-1, 3, 3)
-
     def query_embedding(self, R_j_from_i: Tensor, warp: bool = True) -> Tensor:
         """Candidate rotations (..., 3, 3), OpenCV -> (..., E') rotation half of the energy.
 
         E' = hidden (the first-layer rotation half), followed with the warp energy by the
         flattened warp matrix of each rotation (`model/warp.py`; left out with warp=False, for
-        `pair_energies`), and with the frame energy by the flattened rotation itself.
+        `pair_energies`).
         """
         R_in = R_j_from_i
         if self.config.rotation_input == "pytorch3d-row":
@@ -126,28 +101,20 @@ class RelPoseModel(nn.Module):
         parts = [self.head.query_embedding(R_in)]
         if self.config.warp and warp:
             parts.append(warp_matrix(R_j_from_i, self.map_size).flatten(-2))
-        if self.config.frame:
-            parts.append(R_j_from_i.flatten(-2))
         return torch.cat(parts, -1)
 
     def energy_terms(self, pair: Tensor, query: Tensor,
                      warp: Tensor | None = None) -> dict[str, Tensor]:
         """Pair halves (P, E) and rotation halves (Q, E') or (P, Q, E') -> each term's (P, Q)
-        energies: "mlp", then "warp" and "frame" where the model has them. warp: the (P, Q)
+        energies: "mlp", then "warp" where the model has it. warp: the (P, Q)
         warp scores when they were gathered already (the query then has no warp part)."""
         h = self.config.hidden
         terms = {"mlp": self.head(pair[:, :h], query[..., :h])}
-        start = q_start = h
         if self.config.warp:
             n = self.map_size**4
             if warp is None:
-                warp = _bilinear(pair[:, start : start + n], query[..., q_start : q_start + n])
-                q_start += n
+                warp = _bilinear(pair[:, h : h + n], query[..., h : h + n])
             terms["warp"] = self.warp_scale * warp
-            start += n
-        if self.config.frame:
-            frame = query[..., q_start : q_start + 9]
-            terms["frame"] = _bilinear(pair[:, start : start + 9], frame)
         return terms
 
     def score(self, pair: Tensor, query: Tensor) -> Tensor:

@@ -11,8 +11,8 @@ from relpose_cli.io import atomic_path
 def plot_learning_curve(log_csv: str | Path, out_png: str | Path) -> Path:
     """Loss (left) and validation Acc@15/Acc@30 (right) against training step.
 
-    The left panel shows the NLL column where the log has one (runs with `--up-weight` add an
-    up-axis term to "loss"); older logs' "loss" is the NLL itself.
+    The left panel shows the NLL column where the log has one (logs of runs with the removed
+    auxiliary losses added them to "loss"); older logs' "loss" is the NLL itself.
     """
     import matplotlib
 

@@ -28,11 +28,6 @@ class SequenceBank:
     categories: list[str] = field(default_factory=list)
     symmetric: Tensor | None = None  # (num_sequences,) bool
     trunk: Tensor | None = None  # (M, C, h, w) float16 cached frozen activations
-    # dense labels (`train/dense.py`): cells[m, v] (n, n) = how many labelled points of each map
-    # cell of image m its sequence's view v sees in each of its cells, (M, V, n, n) uint8;
-    # view (M,) = image m's index in its sequence
-    cells: Tensor | None = None
-    view: Tensor | None = None
 
     @property
     def num_sequences(self) -> int:
@@ -63,20 +58,11 @@ class SequenceBank:
             [self.categories[s] for s in keep] if self.categories else [],
             self.symmetric[keep] if self.symmetric is not None else None,
             self.trunk[mask] if self.trunk is not None else None,
-            self.cells[mask] if self.cells is not None else None,
-            self.view[mask] if self.view is not None else None,
         )
 
 
-def load_render_cache(folder: str | Path, max_sequences: int | None = None,
-                      cells: int | None = None) -> SequenceBank:
-    """Read every `.npz` shard of a render cache (images (B,V,S,S,3) uint8, rotations (B,V,3,3)).
-
-    cells: also the dense labels of a cells x cells map (`dense.cell_counts`), from the depth a
-    cache rendered with --depth holds (an error without it)."""
-    from relpose_cli.synthetic.sequences import crop_cameras
-    from relpose_cli.train.dense import cell_counts
-
+def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> SequenceBank:
+    """Read every `.npz` shard of a render cache (images (B,V,S,S,3) uint8, rotations (B,V,3,3))."""
     folder = Path(folder)
     shards = sorted(folder.glob("*.npz"))
     if not shards:
@@ -84,7 +70,7 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None,
             f"no .npz shards in {folder} "
             "(render some with python -m relpose_cli.synthetic.sequences)"
         )
-    images, rots, seqs, cats, syms, labels = [], [], [], [], [], []
+    images, rots, seqs, cats, syms = [], [], [], [], []
     n = 0
     for shard in shards:
         try:
@@ -92,12 +78,6 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None,
                 im, R = z["images"], z["rotations"]
                 cat = [str(c) for c in z["categories"]] if "categories" in z else ["?"] * len(im)
                 sym = [str(s) for s in z["symmetry"]] if "symmetry" in z else ["none"] * len(im)
-                if cells is not None:
-                    if "depth" not in z:
-                        raise RelposeError(f"render shard {shard} has no depth for dense labels "
-                                           "(render the cache with --depth)")
-                    labels += [cell_counts(d, crop_cameras(k, t, r, d.shape[-1]), cells)
-                               for d, k, t, r in zip(z["depth"], z["K"], z["t"], R, strict=True)]
         except (OSError, KeyError, ValueError) as e:
             raise RelposeError(f"cannot read render shard {shard}: {e}") from None
         if im.ndim != 5 or R.shape != im.shape[:2] + (3, 3):
@@ -115,10 +95,6 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None,
             break
     seq = torch.cat(seqs)
     bank = SequenceBank(torch.cat(images), torch.cat(rots), seq, cats, torch.tensor(syms))
-    if cells is not None:
-        bank.cells = torch.from_numpy(np.concatenate(labels))  # (M, V, n, n): views in order
-        first = torch.searchsorted(seq, seq)  # index of each image's sequence's first view
-        bank.view = torch.arange(len(seq)) - first
     if max_sequences and n > max_sequences:
         bank = bank.subset(range(max_sequences))
     return bank

@@ -27,7 +27,6 @@ from relpose_cli.model.regression import RegressionModel, regression_loss, save_
 from relpose_cli.model.relpose import RelPoseModel
 from relpose_cli.model.weights import read_checkpoint, save_checkpoint
 from relpose_cli.train.data import SequenceBank, to_network_input
-from relpose_cli.train.dense import cell_loss
 from relpose_cli.train.loss import candidate_rotations, nll_loss, shared_negatives
 
 
@@ -48,43 +47,25 @@ class TrainConfig:
     val_pairs: int = 200
     ckpt_every: int = 250
     time_limit_min: float = 0.0  # 0 = no limit
-    up_weight: float = 0.0  # > 0: supervise the frame head's third axis with the object's up axis
-    dense_weight: float = 0.0  # > 0: add the dense cell loss (train/dense.py; needs bank.cells)
     seed: int = 0
-
-
-# Object up axis in world coordinates: our renders turn every object z-up (synthetic/meshes.py).
-UP = torch.tensor([0.0, 0.0, 1.0])
 
 
 class TrainStep(nn.Module):
     """One loss evaluation as a module, so DDP can wrap it.
 
     RelPose models get the NLL over candidate rotations; the regression baseline
-    (`--model regression`) the geodesic error of its predicted R_j_from_i. With `up_weight`
-    (frame models on renders only: CO3D's world frames have no common up) the loss adds
-    up_weight · (1 - cos) between each image's third frame axis and the object's up axis in
-    camera coordinates. With `dense_weight` and the batch's dense labels, it adds dense_weight ·
-    the cell loss of every pair's two spatial maps (`train/dense.py`). For RelPose models
-    `parts` keeps the last step's NLL, mean up error (degrees) and cell loss for the log.
+    (`--model regression`) the geodesic error of its predicted R_j_from_i. For RelPose models
+    `parts` keeps the last step's NLL for the log.
     """
 
     def __init__(
         self,
         model: RelPoseModel | RegressionModel,
         shared_negatives: bool = False,
-        up_weight: float = 0.0,
-        dense_weight: float = 0.0,
     ) -> None:
         super().__init__()
-        if up_weight and not getattr(model.config, "frame", False):
-            raise ValueError("up_weight needs a model with the frame energy (frame=True)")
-        if dense_weight and getattr(model.config, "pair_encoder", None) != "corr":
-            raise ValueError("dense_weight needs a model with spatial maps (pair_encoder='corr')")
         self.model = model
         self.shared_negatives = shared_negatives
-        self.up_weight = up_weight
-        self.dense_weight = dense_weight
         self.parts: dict[str, float] = {}
 
     def forward(
@@ -95,10 +76,7 @@ class TrainStep(nn.Module):
         candidates: int,
         grid: Tensor,
         generator: torch.Generator,
-        cells: Tensor | None = None,
-        view: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """cells, view: the rows' `SequenceBank.cells` and `.view` (dense labels), or None."""
         m = self.model
         feats = m.features_from_map(m.backbone.tail(trunk_acts.float()))  # (B·V, D)
         B = feats.shape[0] // seq_views
@@ -126,23 +104,7 @@ class TrainStep(nn.Module):
             energies = m.energies(feats[gi], feats[gj], cands)
         loss = nll_loss(energies)
         self.parts = {"nll": float(loss.detach())}
-        if self.up_weight:
-            cos = up_cosine(m, feats, R)
-            loss = loss + self.up_weight * (1 - cos).mean()
-            angle = torch.rad2deg(torch.acos(cos.detach().clamp(-1, 1)))
-            self.parts["up_err"] = float(angle.mean())
-        if self.dense_weight and cells is not None and view is not None:
-            maps = m.spatial_maps(feats)
-            dense = cell_loss(maps[gi], maps[gj], cells[gi, view[gj]].float())
-            loss = loss + self.dense_weight * dense
-            self.parts["cell_loss"] = float(dense.detach())
         return loss, energies.detach()
-
-
-def up_cosine(model: RelPoseModel, feats: Tensor, R: Tensor) -> Tensor:
-    """Cosine between each image's third frame axis and the object's up axis in its camera."""
-    up_cam = R @ UP.to(R)  # (N, 3)
-    return torch.nn.functional.cosine_similarity(model.frame_axes(feats)[:, :, 2], up_cam, dim=-1)
 
 
 def _rank_world() -> tuple[int, int]:
@@ -191,10 +153,6 @@ def evaluate_pairs(
         feats = model.encode(to_network_input(bank.images[ids], model.image_size))
     regression = isinstance(model, RegressionModel)
     q = None if regression else model.query_embedding(grid)
-    up_err = None
-    if not regression and model.config.frame:
-        cos = up_cosine(model, feats, bank.R[ids])
-        up_err = float(torch.rad2deg(torch.acos(cos.clamp(-1, 1))).median())
     errs, nll, baselines = [], [], []
     for a, b in pairs:
         fa, fb = feats[where[a]][None], feats[where[b]][None]
@@ -215,8 +173,6 @@ def evaluate_pairs(
         "median_err": float(errs_t.median()),
         "nll": sum(nll) / len(nll) if nll else float("nan"),
     }
-    if up_err is not None:
-        out["up_err"] = up_err  # median angle of the third frame axis to the object's up axis
     if per_pair:
         out["errors"] = errs
         out["baselines"] = baselines
@@ -280,9 +236,7 @@ def train(
         elapsed0 = float(extra.get("elapsed", 0.0))
         logger.info("resumed from %s at step %d", resume, step)
 
-    if cfg.dense_weight and train_bank.cells is None:
-        raise ValueError("dense_weight needs a training bank with dense labels (cells)")
-    step_module = TrainStep(model, cfg.shared_negatives, cfg.up_weight, cfg.dense_weight)
+    step_module = TrainStep(model, cfg.shared_negatives)
     runner: nn.Module = step_module
     if world > 1:
         runner = nn.parallel.DistributedDataParallel(runner)
@@ -300,9 +254,6 @@ def train(
         "val_median_err",
         "val_nll",
         "nll",
-        "up_err",
-        "val_up_err",
-        "cell_loss",
     ]
     logf = open(log_path, "w" if new_log else "a", newline="")
     if not new_log:  # keep the columns of the log being continued
@@ -356,8 +307,7 @@ def train(
             v = train_bank.views_of(s)
             rows.append(v[torch.randperm(len(v), generator=gen)[:V]])
         rows = torch.cat(rows)
-        dense = (train_bank.cells[rows], train_bank.view[rows]) if cfg.dense_weight else ()
-        loss, _ = runner(train_bank.trunk[rows], train_bank.R[rows], V, k, grid, gen, *dense)
+        loss, _ = runner(train_bank.trunk[rows], train_bank.R[rows], V, k, grid, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(tail + head, 5.0)
