@@ -4,7 +4,7 @@ For each N and draw of posed photo sets whose photos share one lens and carry th
 cameras_gt.json (posed/gold_cape; renders of `bench/make_turntable.py --lens one`), the
 reconstruction runs as `relpose solve` runs it (`colmap_engine.reconstruct`, features where
 `folder.keypoint_region` says, no --focal), and the written focal is chosen as the command
-chooses it (`solve_cmd._final_focal`): the mapper's refined focal when it registered at least
+chooses it (`api.final_focal`): the mapper's refined focal when it registered at least
 MIN_REGISTERED images, else the view graph's self-calibration, else the calibration's check
 mapper's bundle adjustment, else the 60° default. Printed per cell: verified view-graph edges
 (`focal_calibration.count_verified_edges`), registered images, each candidate focal, the written
@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import cell_arguments, linked_cells  # noqa: E402
 
-from relpose_cli.cli.solve_cmd import _final_focal  # noqa: E402
+from relpose_cli.api import final_focal  # noqa: E402
 from relpose_cli.data.folder import keypoint_region  # noqa: E402
 from relpose_cli.geometry.cameras import default_focal  # noqa: E402
 from relpose_cli.inference.colmap_engine import reconstruct  # noqa: E402
@@ -48,7 +48,7 @@ def true_focal(ps) -> float | None:
 def run_cell(ps) -> dict:
     boxes, masks = keypoint_region(ps)
     recon = reconstruct(ps.paths, ps.sizes, boxes, ps.orientations, masks=masks)
-    written, _ = _final_focal(ps, recon, None, "default")
+    written, _ = final_focal(ps, recon, None, "default")
     f = None if written is None else float(written[0])
     source = ("default" if f is None else "mapper" if f == recon.focal
               else "view graph" if f == recon.calibrated_focal else "check BA")

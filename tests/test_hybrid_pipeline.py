@@ -225,7 +225,7 @@ def test_solve_without_registration_keeps_the_default_focal(tmp_path, weights, m
 def test_written_focal_falls_back_to_the_check_mappers_bundle_adjustment(tmp_path):
     """Fewer than MIN_REGISTERED cameras and no calibrated focal: the calibration's check
     mapper's focal is written when it is plausible, else the default field of view."""
-    from relpose_cli.cli.solve_cmd import _final_focal
+    from relpose_cli.api import final_focal as _final_focal
     from relpose_cli.data.folder import load_photo_set
 
     ps = load_photo_set(_folder(tmp_path / "set", 3))
@@ -242,7 +242,7 @@ def test_written_focal_falls_back_to_the_check_mappers_bundle_adjustment(tmp_pat
 
 
 def test_known_focal_from_option_exif_or_nothing(tmp_path):
-    from relpose_cli.cli.solve_cmd import known_focal
+    from relpose_cli.api import known_focal
     from relpose_cli.data.folder import load_photo_set
 
     ps = load_photo_set(_folder(tmp_path / "exif", 2, exif_focal35=28))
@@ -321,7 +321,7 @@ def test_load_models_skips_the_network_for_geometry_only(monkeypatch):
 def test_reconstruction_beside_the_model_returns_its_value_and_reraises_its_error():
     import threading
 
-    from relpose_cli.cli.solve_cmd import _Beside
+    from relpose_cli.api import _Beside
 
     started = threading.Event()
     job = _Beside(lambda: started.wait(5) and "colmap")
@@ -342,6 +342,7 @@ def test_solve_starts_the_geometry_before_it_imports_torch():
     import sys
 
     code = ("import sys\n"
+            "from relpose_cli import api\n"
             "from relpose_cli.cli import solve_cmd\n"
             "from relpose_cli.data import autobox, folder\n"
             "from relpose_cli.export import json_io\n"

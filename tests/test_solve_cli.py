@@ -122,10 +122,10 @@ def test_bad_inputs_fail_cleanly(tmp_path, weights, monkeypatch):
     assert not out.exists()
     assert list(tmp_path.glob(".*.tmp")) == []
 
-    from relpose_cli.cli import solve_cmd
+    from relpose_cli import api
 
     started = []
-    monkeypatch.setattr(solve_cmd, "_reconstruction", lambda *a: started.append(a))
+    monkeypatch.setattr(api, "_reconstruction", lambda *a: started.append(a))
     res = runner.invoke(app, ["solve", str(root), "--out", str(out), "--weights",
                               str(tmp_path / "missing.pt")])
     assert res.exit_code == 2 and "checkpoint not found" in res.output

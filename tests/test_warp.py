@@ -82,7 +82,7 @@ def test_gathered_warp_scores_equal_the_warp_matrix_product():
 
 
 def test_pair_energies_equal_the_query_embedding_path_and_have_gradients():
-    cfg = ModelConfig(image_size=64, spatial_channels=8, hidden=32, warp=True, frame=True)
+    cfg = ModelConfig(image_size=64, spatial_channels=8, hidden=32, warp=True)
     torch.manual_seed(2)
     model = RelPoseModel(cfg, pretrained_backbone=False).eval()
     feats = model.encode(torch.randn(3, 3, 64, 64)).detach()

@@ -12,6 +12,7 @@ import torch
 import typer
 from rich.table import Table
 
+from relpose_cli import api
 from relpose_cli.cli.common import console, handle_errors
 from relpose_cli.errors import RelposeError
 
@@ -46,26 +47,6 @@ def _parse_box(text: str | None, option: str) -> tuple[float, float, float, floa
     if len(values) != 4:
         raise RelposeError(f"{option} must be x1,y1,x2,y2 in pixels, got {text!r}")
     return tuple(values)  # type: ignore[return-value]
-
-
-def _boxes(image1: Path, image2: Path, box1: tuple | None, box2: tuple | None,
-           mode: str) -> tuple[tuple | None, tuple | None]:
-    """The two object boxes: --box1/--box2 where given, else automatic (mode auto) or None."""
-    if mode != "auto" or (box1 is not None and box2 is not None):
-        return box1, box2
-    from relpose_cli.data.autobox import auto_boxes
-
-    auto, _ = auto_boxes([image1, image2])
-    return (box1 if box1 is not None else auto[0], box2 if box2 is not None else auto[1])
-
-
-def _crop(path: Path, size: int, box: tuple[float, float, float, float] | None = None):
-    """The network crop of one photo: square box × 1.15 around `box`, or the whole image."""
-    from relpose_cli.data.images import make_crop, read_image
-
-    image = read_image(path)
-    crop, _ = make_crop(image, box, size, name=path.name)
-    return crop
 
 
 @handle_errors
@@ -112,35 +93,17 @@ def command(
     """How are two photos of one object rotated relative to each other? (P(R | I1, I2))"""
     from relpose_cli.export.distribution_plot import plot_distribution
     from relpose_cli.geometry.rotations import euler_yaw_pitch_roll, matrix_to_axis_angle
-    from relpose_cli.geometry.so3_grid import healpix_grid, uniform_samples
-    from relpose_cli.inference.distribution import find_modes, pair_distribution
+    from relpose_cli.inference.distribution import find_modes
     from relpose_cli.io import write_text_atomic
-    from relpose_cli.model.weights import load_model
 
-    for p in (image1, image2):
+    for p in (image1, image2):  # before the rotation files, as the user listed them
         if not p.is_file():
             raise RelposeError(f"image not found: {p}")
-    if image1.resolve() == image2.resolve():
-        raise RelposeError(f"the same image was given twice: {image1}")
-    if samples < 1:
-        raise RelposeError("--samples must be positive")
     gt_R = _load_rotation_file(gt, "--gt")[0] if gt else None
     query = _load_rotation_file(rotations, "--rotations") if rotations else None
-    from relpose_cli.data.autobox import check_mode
-
-    box = check_mode(box)
-    model = load_model(weights)
-    boxes = _boxes(image1, image2, _parse_box(box1, "--box1"), _parse_box(box2, "--box2"), box)
-    crops = [_crop(image1, model.image_size, boxes[0]), _crop(image2, model.image_size, boxes[1])]
-    from relpose_cli.data.images import to_tensor
-
-    with torch.no_grad():
-        feats = model.encode(to_tensor(crops))
-    if grid is not None:
-        rots = healpix_grid(grid)
-    else:
-        rots = uniform_samples(samples, torch.Generator().manual_seed(seed))
-    dist = pair_distribution(model, feats[0], feats[1], rots)
+    res = api.pairwise(image1, image2, weights, _parse_box(box1, "--box1"),
+                       _parse_box(box2, "--box2"), box, samples, grid, seed, query)
+    dist, crops, rots = res.distribution, res.crops, res.distribution.rotations
     modes = find_modes(dist, nms, top)
 
     table = Table(
@@ -181,13 +144,8 @@ def command(
         "entropy": dist.entropy,
         "probability_sum": float(dist.probs.sum()),
     }
-    if query is not None:
-        with torch.no_grad():
-            pair = model.pair_embedding(feats[:1], feats[1:])
-            e_q = model.score(pair, model.query_embedding(query))[0]
-        # log-probability density relative to the uniform measure, estimated with the samples
-        log_z = torch.logsumexp(dist.energies, 0) - math.log(len(rots))
-        result["rotations"] = [{"energy": float(e), "log_prob": float(e - log_z)} for e in e_q]
+    if res.query is not None:
+        result["rotations"] = res.query
     if json_out:
         write_text_atomic(json_out, json.dumps(result, indent=2))
     if plot:

@@ -1,10 +1,11 @@
 """Whether a photo set's background stands still (a turntable capture) or moves (a walk around).
 
 On a turntable the camera and the room stay put while the object turns: features off the
-object then say "nothing moved", so geometry must use the object's masks only
-(docs/experiments.md, "Object-only features on a still background"). When the camera walks around the object, the background moves with
-the object's rotation and its features help: on `posed/gold_cape` (N = 20) geometry inside the
-crop boxes reached Acc@30 1.00 against 0.63 inside the shrunk masks (docs/experiments.md).
+object then say "nothing moved", so geometry must use the object's masks only. When the camera
+walks around the object, the background moves with the object's rotation and its features
+help: on `posed/gold_cape` (N = 20) geometry inside the crop boxes reached Acc@30 1.00 against
+0.63 inside the shrunk masks (docs/experiments.md, "Object-only features on a still
+background").
 The test: the normalised cross-correlation of two photos' grey 64-px copies over the pixels
 outside both object boxes, median over all pairs. It was 1.00 on still-background renders and
 0.01–0.69 on the walk-around sets (gold_cape, the CO3D frames).

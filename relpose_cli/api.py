@@ -1,0 +1,389 @@
+"""The library behind the commands: `solve`, `pairwise` and `export`, each what its CLI calls.
+
+    from relpose_cli import api
+    solution = api.solve("photos/")                    # Solution: .cameras, .accuracy, ...
+    print(solution.cameras.R)                          # (N, 3, 3) OpenCV R_cam_from_world
+    api.export(solution.cameras, "colmap", "sparse/0")
+    dist = api.pairwise("photos/a.jpg", "photos/b.jpg")  # P(R_2_from_1 | I1, I2)
+
+`relpose solve` starts the photos' reconstruction before it imports torch, so this module
+imports torch only inside the functions that need it.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+from relpose_cli.errors import RelposeError
+from relpose_cli.geometry.cameras import Cameras
+from relpose_cli.inference.options import SolveOptions
+from relpose_cli.progress import progress as make_progress
+
+GEOMETRY_CROP = 32  # crop size under --geometry only (no network looks at the crops)
+EXPORTS = ("json", "colmap", "ply", "nerfstudio", "plot", "html")
+T = TypeVar("T")
+
+
+@dataclass
+class Solution:
+    """What `solve` found. cameras: every photo's camera (cams.json's content); photos: the
+    `PhotoSet` solved (names, paths, boxes and their sources, ground truth); focal_source:
+    option | exif | colmap | default; accuracy: {15.0: Acc@15, 30.0: Acc@30} against the
+    folder's cameras_gt.json, or None; reconstruction: pycolmap's, when geometry ran."""
+
+    cameras: Cameras
+    photos: Any
+    focal_source: str
+    accuracy: dict[float, float] | None = None
+    reconstruction: Any = None
+
+
+def solve(
+    folder: str | Path,
+    options: SolveOptions = SolveOptions(),
+    weights: str | Path | None = None,
+    focal: float | None = None,
+    distance: float = 1.0,
+    bboxes: str | Path | None = None,
+    masks: str | Path | None = None,
+    box: str = "auto",
+    register: Cameras | str | Path | None = None,
+    progress=None,
+) -> Solution:
+    """Camera rotations (and object-facing cameras) of the photos in `folder`.
+
+    options: the solve settings (`SolveOptions`: method, geometry, seed, ...). weights: a
+    checkpoint (default the bundled model). focal: pixels (default EXIF, else COLMAP's
+    self-calibration, else a 60° field of view). distance: t = (0, 0, distance). bboxes / masks
+    / box: object boxes (a bboxes.json, a mask folder, else "auto" or "whole"). register:
+    cameras (or a cams.json) kept fixed while the other photos are added. progress: a Rich
+    Progress or None.
+    """
+    from relpose_cli.data.autobox import check_mode
+    from relpose_cli.data.folder import load_photo_set
+
+    options.validate()
+    if not (distance > 0 and np.isfinite(distance)):
+        raise RelposeError(f"--distance must be a positive number, got {distance}")
+    if focal is not None and not (focal > 0 and np.isfinite(focal)):
+        raise RelposeError(f"--focal must be a positive number of pixels, got {focal}")
+    if register is not None and options.geometry == "only":
+        raise RelposeError("--geometry only cannot be combined with --register")
+    box = check_mode(box)
+    if isinstance(register, str | Path):
+        from relpose_cli.export.json_io import read_cameras
+
+        register = read_cameras(register)
+    if weights is not None and options.geometry != "only":
+        check_checkpoint_file(Path(weights))  # before the geometry starts
+    photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks, box=box)
+    if progress is None:
+        with make_progress(quiet=True) as bar:
+            return _solve(photo_set, options, weights, focal, distance, register, bar)
+    return _solve(photo_set, options, weights, focal, distance, register, progress)
+
+
+def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar) -> Solution:
+    prior, focal_source = known_focal(photo_set, focal)
+    recon = None
+    # torch is imported only once the photos' geometry runs beside it (`_Beside`)
+    colmap_job = (_Beside(lambda: _reconstruction(photo_set, prior, opts.seed, bar))
+                  if old is None and opts.geometry != "off" else None)
+    import torch
+
+    from relpose_cli.data.folder import load_crops
+    from relpose_cli.data.images import to_tensor
+    from relpose_cli.inference.pipeline import (
+        build_scorer,
+        colmap_hybrid_rotations,
+        colmap_only_rotations,
+        estimate_rotations,
+        register_rotations,
+    )
+    from relpose_cli.model.weights import load_model, model_id
+
+    # --geometry only needs no network: the crops only give N and the sizes then
+    model = load_model(weights) if opts.geometry != "only" else None
+    crops = load_crops(photo_set, model.image_size if model is not None else GEOMETRY_CROP)
+    images = to_tensor([c.image for c in crops])
+    if colmap_job is not None and opts.geometry == "auto":
+        scorer = build_scorer(model, images, opts, progress=bar)
+        recon = colmap_job.result()
+        res = colmap_hybrid_rotations(model, images, recon, opts, progress=bar, scorer=scorer)
+    elif colmap_job is not None:
+        recon = colmap_job.result()
+        res = colmap_only_rotations(recon, len(photo_set))
+    elif old is None:
+        res = estimate_rotations(model, images, opts, progress=bar)
+    else:
+        index = {n: k for k, n in enumerate(photo_set.names)}
+        missing = [n for n in old.names if n not in index]
+        if missing:
+            raise RelposeError(f"the cameras to keep include {missing[0]}, which is not in "
+                               f"{photo_set.root}")
+        fixed = {index[n]: torch.as_tensor(old.R[k]) for k, n in enumerate(old.names)}
+        res = register_rotations(model, images, fixed, opts, progress=bar)
+        res.settings["geometry"] = "off"  # registration uses the learned energies only
+    focal_px, focal_source = final_focal(photo_set, recon, prior, focal_source)
+    res.settings["focal_source"] = focal_source
+    meta = {"model": model_id(model) if model is not None else None, "solver": res.settings}
+    cams = Cameras.object_facing(
+        photo_set.names, res.rotations, [c.width for c in crops], [c.height for c in crops],
+        distance=distance, focal=focal_px, confidence=res.confidence, meta=meta,
+    )
+    if old is not None:  # old cameras keep everything they had, not only their rotations
+        pos = {n: k for k, n in enumerate(old.names)}
+        for k, n in enumerate(cams.names):
+            if n in pos:
+                j = pos[n]
+                cams.R[k], cams.t[k], cams.focal[k] = old.R[j], old.t[j], old.focal[j]
+                cams.confidence[k] = old.confidence[j]
+    return Solution(cams, photo_set, focal_source, gt_accuracy(photo_set, cams.R), recon)
+
+
+@dataclass
+class PairResult:
+    """What `pairwise` found: distribution (a `PairDistribution` over the rotations tried:
+    rotations, energies, probs, entropy; modes by `inference.distribution.find_modes`), the two
+    network crops (S, S, 3) uint8, and for given query rotations their energy and log density
+    relative to the uniform measure (else None)."""
+
+    distribution: Any
+    crops: tuple[np.ndarray, np.ndarray]
+    query: list[dict[str, float]] | None = None
+
+
+def pairwise(
+    image1: str | Path,
+    image2: str | Path,
+    weights: str | Path | None = None,
+    box1: tuple[float, float, float, float] | None = None,
+    box2: tuple[float, float, float, float] | None = None,
+    box: str = "auto",
+    samples: int = 50000,
+    grid: int | None = None,
+    seed: int = 0,
+    rotations=None,
+) -> PairResult:
+    """P(R_2_from_1 | I1, I2) of two photos over `samples` uniform rotations (or the HEALPix
+    grid of level `grid`). box1 / box2: object boxes in pixels, else `box` (auto: estimated;
+    whole: the whole image). rotations: (Q, 3, 3) R_2_from_1 to score as well."""
+    import math
+
+    import torch
+
+    from relpose_cli.data.autobox import auto_boxes, check_mode
+    from relpose_cli.data.images import make_crop, read_image, to_tensor
+    from relpose_cli.geometry.so3_grid import healpix_grid, uniform_samples
+    from relpose_cli.inference.distribution import pair_distribution
+    from relpose_cli.model.weights import load_model
+
+    paths = [Path(image1), Path(image2)]
+    for p in paths:
+        if not p.is_file():
+            raise RelposeError(f"image not found: {p}")
+    if paths[0].resolve() == paths[1].resolve():
+        raise RelposeError(f"the same image was given twice: {paths[0]}")
+    if samples < 1:
+        raise RelposeError("--samples must be positive")
+    boxes = [box1, box2]
+    if check_mode(box) == "auto" and None in boxes:
+        auto, _ = auto_boxes(paths)
+        boxes = [b if b is not None else a for b, a in zip(boxes, auto, strict=True)]
+    model = load_model(weights)
+    crops = tuple(make_crop(read_image(p), b, model.image_size, name=p.name)[0]
+                  for p, b in zip(paths, boxes, strict=True))
+    with torch.no_grad():
+        feats = model.encode(to_tensor(list(crops)))
+    rots = (healpix_grid(grid) if grid is not None
+            else uniform_samples(samples, torch.Generator().manual_seed(seed)))
+    dist = pair_distribution(model, feats[0], feats[1], rots)
+    query = None
+    if rotations is not None:
+        with torch.no_grad():
+            pair = model.pair_embedding(feats[:1], feats[1:])
+            e_q = model.score(pair, model.query_embedding(torch.as_tensor(rotations).float()))[0]
+        # log-probability density relative to the uniform measure, estimated with the samples
+        log_z = torch.logsumexp(dist.energies, 0) - math.log(len(rots))
+        query = [{"energy": float(e), "log_prob": float(e - log_z)} for e in e_q]
+    return PairResult(dist, crops, query)
+
+
+def export(
+    cameras: Cameras,
+    to: str,
+    out: str | Path,
+    scale: float | None = None,
+    images_root: str | Path | None = None,
+    shared_camera: bool = False,
+    binary: bool = False,
+    source: str | Path | None = None,
+) -> Path:
+    """Write `cameras` for another tool -> the path written.
+
+    to: json (cams.json) | colmap (a model folder: text, or `binary`; `shared_camera`: one
+    camera for all images) | ply (camera frusta) | nerfstudio (transforms.json, file paths
+    relative to `images_root`) | plot (PNG; thumbnails from `images_root`) | html (a page with
+    the frusta, each photo and its box: photos from `images_root`, else beside `source`, the
+    cams.json whose boxes it shows). scale: frustum size (default from the camera spread).
+    """
+    out = Path(out)
+    root = Path(images_root) if images_root is not None else None
+    if to == "json":
+        from relpose_cli.export.json_io import write_cameras
+
+        return write_cameras(cameras, out)
+    if to == "colmap":
+        from relpose_cli.export.colmap import write_colmap
+
+        return write_colmap(cameras, out, shared_camera=shared_camera, binary=binary)
+    if to == "ply":
+        from relpose_cli.export.ply import write_ply
+
+        return write_ply(cameras, out, scale=scale)
+    if to == "nerfstudio":
+        from relpose_cli.export.nerfstudio import write_transforms
+
+        return write_transforms(cameras, out, images_root=root)
+    if to == "plot":
+        from relpose_cli.export.plots import load_thumbnails, write_plot
+
+        thumbs = load_thumbnails(cameras, root) if root is not None else None
+        return write_plot(cameras, out, scale=scale, thumbnails=thumbs)
+    if to == "html":
+        return _write_html(cameras, out, scale, root, Path(source) if source else None)
+    raise RelposeError(f"unknown export {to!r}; choose one of {', '.join(EXPORTS)}")
+
+
+def _write_html(cams: Cameras, out: Path, scale: float | None, images_root: Path | None,
+                source: Path | None) -> Path:
+    """The HTML viewer with each photo's thumbnail and box beside the frusta."""
+    from relpose_cli.export.html import write_html
+    from relpose_cli.export.json_io import read_image_boxes
+    from relpose_cli.export.plots import load_thumbnails
+    from relpose_cli.log import logger
+
+    if images_root is not None and not images_root.is_dir():
+        raise RelposeError(f"--images-root {images_root} is not a folder")
+    boxes = read_image_boxes(source) if source is not None and source.is_file() else {}
+    root = images_root if images_root is not None else (
+        source.parent if source is not None and source.is_file() else None)
+    thumbs = load_thumbnails(cams, root, max_side=256) if root is not None else {}
+    if len(thumbs) < len(cams):
+        logger.info("photos found for %d of %d cameras in %s (see --images-root)",
+                    len(thumbs), len(cams), root)
+    return write_html(cams, out, scale=scale, thumbnails=thumbs, boxes=boxes)
+
+
+# --------------------------------------------------------------------------------------------
+# solve's steps
+
+
+def check_checkpoint_file(path: Path) -> None:
+    """Fail now, without torch, on a checkpoint that is missing or that no PyTorch file can be:
+    torch.save writes a zip archive, older PyTorch a pickle (first byte 0x80)."""
+    if not path.is_file():
+        raise RelposeError(f"checkpoint not found: {path}")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not (head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"):
+        raise RelposeError(f"cannot read checkpoint {path}: not a valid PyTorch file "
+                           "(neither a zip archive nor a pickle)")
+
+
+def known_focal(photo_set, focal: float | None) -> tuple[np.ndarray | None, str]:
+    """Per-photo focal (pixels) known before any geometry, and its source: --focal ("option"),
+    else EXIF 35 mm equivalents when every photo has one ("exif"), else (None, "default")."""
+    from relpose_cli.data.images import exif_focal
+
+    n = len(photo_set)
+    if focal is not None:
+        return np.full(n, float(focal)), "option"
+    exif = [exif_focal(p, w, h) for p, (w, h) in zip(photo_set.paths, photo_set.sizes,
+                                                     strict=True)]
+    if all(f is not None for f in exif):
+        return np.asarray(exif, dtype=np.float64), "exif"
+    return None, "default"
+
+
+def final_focal(photo_set, recon, prior: np.ndarray | None, source: str
+                ) -> tuple[np.ndarray | None, str]:
+    """The focal to write: a known one (--focal, EXIF), else COLMAP's shared focal when it is
+    plausible (refined by the mapper when it registered enough images, else the view graph's
+    self-calibration, else the bundle adjustment of the calibration's check mapper, which
+    builds a model where the main mapper may not), else None (the default field of view)."""
+    from relpose_cli.inference.pipeline import MIN_REGISTERED
+
+    if prior is not None or recon is None:
+        return prior, source
+    longest = max(max(size) for size in photo_set.sizes)
+
+    def plausible(f: float | None) -> bool:  # fields of view between ~10° and ~100°
+        return f is not None and 0.4 * longest <= f <= 6 * longest
+
+    if len(recon.rotations) >= MIN_REGISTERED and plausible(recon.focal):
+        return np.full(len(photo_set), float(recon.focal)), "colmap"
+    for f in (recon.calibrated_focal, recon.bundle_adjusted_focal):
+        if plausible(f):
+            return np.full(len(photo_set), float(f)), "colmap"
+    return None, "default"
+
+
+def gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
+    """Acc@15/30 over all ordered pairs of the images that have ground truth (≥ 2), else None."""
+    from relpose_cli.inference.pipeline import pairwise_accuracy
+
+    if not photo_set.gt:
+        return None
+    keep = [k for k, n in enumerate(photo_set.names) if n in photo_set.gt]
+    if len(keep) < 2:
+        return None
+    R_gt = np.stack([photo_set.gt[photo_set.names[k]].R for k in keep])
+    return pairwise_accuracy(R[keep], R_gt)
+
+
+def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar):
+    """pycolmap's reconstruction of the photos: keypoints on the whole photos (on the object
+    only when the background stands still), the shared camera started at a known focal."""
+    from relpose_cli.data.folder import keypoint_region
+    from relpose_cli.inference.colmap_engine import reconstruct
+
+    task = bar.add_task("COLMAP reconstruction", total=None)
+    start = None  # one shared camera takes one focal: a known one when the photos agree on it
+    if prior is not None and np.ptp(prior) <= 0.01 * np.median(prior):
+        start = float(np.median(prior))
+    boxes, masks = keypoint_region(photo_set)
+    recon = reconstruct(photo_set.paths, photo_set.sizes, boxes, photo_set.orientations,
+                        seed=seed, masks=masks, focal=start)
+    bar.update(task, total=1, completed=1)
+    return recon
+
+
+class _Beside:
+    """`work()` started in a daemon thread now, its value (or its exception) at `result()`.
+    OpenCV and pycolmap release the GIL, so the reconstruction shares the cores with the torch
+    import, the model and its pairwise table, which run meanwhile in the caller's thread."""
+
+    def __init__(self, work: Callable[[], T]) -> None:
+        self._done: dict[str, object] = {}
+
+        def run() -> None:
+            try:
+                self._done["value"] = work()
+            except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
+                self._done["error"] = e
+
+        self._thread = threading.Thread(target=run, name="colmap", daemon=True)
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        if "error" in self._done:
+            raise self._done["error"]  # type: ignore[misc]
+        return self._done["value"]
