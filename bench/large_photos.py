@@ -2,6 +2,7 @@
 
     python bench/large_photos.py [--folder ../shared/photos/posed/gold_cape] [--n 5] [--runs 3]
                                  [--tmp /tmp/relpose-large] [--pythonpath DIR]
+                                 [--solve-args "--geometry only"]
 
 N evenly spaced photos of the folder are upscaled (Pillow LANCZOS) to 12 MP (3464 px square for
 the 1000-px gold_cape frames, so below `images.LARGE_SIDE`: decoded in full, as any phone photo)
@@ -11,7 +12,8 @@ under /usr/bin/time (peak resident set size, wall time, CPU time = user + system
 loaded machine disturbs less than the wall time); the two sizes alternate, run after run,
 so a change of the machine's load hits both alike, and the load average is printed with each
 run. --pythonpath runs another checkout's package (e.g. the main branch, for the numbers before
-the change). Prints per size the mean and standard error over the runs and the 48/12 ratios.
+the change); --solve-args adds options to every solve (`--geometry only` leaves out the torch
+import and the model, whose memory otherwise dominates the peak). Prints per size the mean and standard error over the runs and the 48/12 ratios.
 """
 
 from __future__ import annotations
@@ -70,14 +72,15 @@ def build(folder: Path, n: int, root: Path) -> dict[str, Path]:
     return out
 
 
-def run(folder: Path, out: Path, pythonpath: str | None) -> tuple[float, float, float, str]:
+def run(folder: Path, out: Path, pythonpath: str | None, extra: list[str]
+        ) -> tuple[float, float, float, str]:
     """(peak RSS MiB, wall s, CPU s, accuracy line) of one `relpose solve` in a fresh
     process."""
     env = dict(os.environ)
     if pythonpath:
         env["PYTHONPATH"] = pythonpath
     cmd = ["/usr/bin/time", "-f", "TIME %M %e %U %S", sys.executable, "-m", "relpose_cli", "solve",
-           str(folder), "--out", str(out)]
+           str(folder), "--out", str(out), *extra]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise SystemExit(f"failed: {' '.join(cmd)}\n{res.stderr[-3000:]}")
@@ -100,6 +103,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--tmp", type=Path, default=Path("/tmp/relpose-large"))
     ap.add_argument("--pythonpath", default=None)
+    ap.add_argument("--solve-args", default="", help="more `relpose solve` options")
     args = ap.parse_args()
     if not args.folder.is_dir():
         raise SystemExit(f"photo folder not found: {args.folder}")
@@ -107,12 +111,13 @@ def main() -> None:
     stats: dict[str, dict[str, list[float]]] = {k: {"mem": [], "time": [], "cpu": []}
                                                 for k in sets}
     print(f"{args.n} photos of {args.folder.name}; package from "
-          f"{args.pythonpath or 'the installed checkout'}; {os.cpu_count()} cores")
+          f"{args.pythonpath or 'the installed checkout'}; {os.cpu_count()} cores; solve "
+          f"options: {args.solve_args or 'default'}")
     for r in range(args.runs):
         for label, folder in sets.items():
             load = os.getloadavg()[0]
             mem, wall, cpu, acc = run(folder, args.tmp / f"cams_{label}.json",
-                                      args.pythonpath)
+                                      args.pythonpath, args.solve_args.split())
             stats[label]["mem"].append(mem)
             stats[label]["time"].append(wall)
             stats[label]["cpu"].append(cpu)

@@ -28,7 +28,7 @@ SIZE, FOCAL, DIST = 384, 400.0, 2.6
 
 
 def _look_at(centre: np.ndarray) -> np.ndarray:
-    from relpose_cli.synthetic.sequences import look_at_np
+    from relpose_cli.synthetic.viewpoints import look_at_np
 
     return look_at_np(centre, np.array([0.0, 0.0, 1.0]))
 
@@ -37,7 +37,7 @@ def _scene():
     """A textured box (the object, at the origin) in a textured cylindrical room with a floor."""
     import trimesh
 
-    from relpose_cli.synthetic.procedural import tex_label
+    from relpose_cli.synthetic.textures import tex_label
     from relpose_cli.synthetic.render import MODE_TRIPLANAR, Part, RenderObject
 
     rng = np.random.default_rng(0)
@@ -254,3 +254,17 @@ def test_cams_json_version_1_still_reads(tmp_path):
     assert read_image_fields(path) == {"a.jpg": {}}
     assert sparse_path(Path("x/cams.json")) == Path("x/cams.sparse")
     assert sparse_path(Path("x/cams")) == Path("x/cams.sparse")
+
+
+def test_points_are_coloured_from_the_photos(walk_around, reconstruction):
+    folder, _, _, _ = walk_around
+    sparse = reconstruction.sparse
+    diffs = []
+    for _, rgb, _, track in list(sparse.points.values())[:200]:
+        a, b = track[0]
+        im = sparse.images[a]
+        photo = np.asarray(Image.open(folder / im.name).convert("RGB"))
+        x, y = im.xy[b]
+        diffs.append(np.abs(photo[int(y), int(x)].astype(int) - rgb).mean())
+    assert np.median(diffs) < 15  # the mean over the track's views, near each one's pixel
+    assert len({tuple(p[1]) for p in sparse.points.values()}) > 20  # not one colour for all

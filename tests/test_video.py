@@ -75,6 +75,12 @@ def test_fewer_frames_spread_over_the_whole_clip(clip, tmp_path):
     assert len(list(tmp_path.glob("frame_*.jpg"))) == 4
 
 
+def test_a_video_given_as_a_photo_folder_says_what_to_do(clip):
+    path, _ = clip
+    with pytest.raises(RelposeError, match="is a video: take its frames first"):
+        load_photo_set(path)
+
+
 def test_pick_frames_splits_evenly():
     scores = [0, 5, 1, 1, 9, 2, 3, 3, 3, 0]
     assert pick_frames(scores, 3) == [1, 4, 6]

@@ -95,6 +95,11 @@ def _image_folder(path: Path) -> Path:
     if not path.exists():
         raise RelposeError(f"photo folder not found: {path}")
     if not path.is_dir():
+        from relpose_cli.data.video import is_video
+
+        if is_video(path):
+            raise RelposeError(f"{path} is a video: take its frames first (`relpose solve "
+                               f"{path.name} --frames N`, or `data.video.extract_frames`)")
         raise RelposeError(f"{path} is not a folder (give the folder that holds the photos)")
     sub = path / "images"
     return sub if sub.is_dir() else path

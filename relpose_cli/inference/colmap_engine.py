@@ -39,7 +39,7 @@ from relpose_cli.inference.colmap_images import (
     scale_focal,
     stage_images,
 )
-from relpose_cli.inference.sparse_model import sparse_from_pycolmap
+from relpose_cli.inference.sparse_model import colour_points, sparse_from_pycolmap
 from relpose_cli.log import logger
 
 MAPPERS = ("global", "incremental")
@@ -427,7 +427,12 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             best, model = _largest(run_mapper(pycolmap, db, images, out, mapper, seed), index,
                                    edges, mapper, staged.scales)
             if model is not None and KEEP_MODEL:
-                best.sparse = sparse_from_pycolmap(model, images, index, paths, staged.scales)
+                try:
+                    best.sparse = sparse_from_pycolmap(model, None, index, paths,
+                                                       staged.scales)
+                    colour_points(best.sparse, paths)
+                except Exception as e:  # noqa: BLE001 - the cameras stand without the model
+                    logger.warning("cannot keep the reconstruction's points (%s)", e)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
             logger.warning("COLMAP reconstruction failed (%s): learned energies only", e)
             return Reconstruction(mapper=mapper)
