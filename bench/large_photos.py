@@ -13,7 +13,8 @@ loaded machine disturbs less than the wall time); the two sizes alternate, run a
 so a change of the machine's load hits both alike, and the load average is printed with each
 run. --pythonpath runs another checkout's package (e.g. the main branch, for the numbers before
 the change); --solve-args adds options to every solve (`--geometry only` leaves out the torch
-import and the model, whose memory otherwise dominates the peak). Prints per size the mean and standard error over the runs and the 48/12 ratios.
+import and the model, whose memory otherwise dominates the peak). Prints per size the mean
+and standard error over the runs and the 48/12 ratios.
 """
 
 from __future__ import annotations
