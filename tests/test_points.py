@@ -14,7 +14,13 @@ from relpose_cli.export.json_io import (
     read_image_fields,
     write_cameras,
 )
-from relpose_cli.export.points import geometry_cameras, object_frame, triangulate, undistorted
+from relpose_cli.export.points import (
+    geometry_cameras,
+    object_frame,
+    reconstructed_indices,
+    triangulate,
+    undistorted,
+)
 from relpose_cli.geometry.cameras import Cameras
 from relpose_cli.inference.sparse_model import (
     SparseImage,
@@ -37,8 +43,8 @@ def _scene():
     """A textured box (the object, at the origin) in a textured cylindrical room with a floor."""
     import trimesh
 
-    from relpose_cli.synthetic.textures import tex_label
     from relpose_cli.synthetic.render import MODE_TRIPLANAR, Part, RenderObject
+    from relpose_cli.synthetic.textures import tex_label
 
     rng = np.random.default_rng(0)
 
@@ -268,3 +274,15 @@ def test_points_are_coloured_from_the_photos(walk_around, reconstruction):
         diffs.append(np.abs(photo[int(y), int(x)].astype(int) - rgb).mean())
     assert np.median(diffs) < 15  # the mean over the track's views, near each one's pixel
     assert len({tuple(p[1]) for p in sparse.points.values()}) > 20  # not one colour for all
+
+
+def test_reconstructed_indices_follow_the_solve_settings():
+    from relpose_cli.inference.colmap_engine import Reconstruction
+
+    recon = Reconstruction({k: np.eye(3) for k in (0, 2, 3, 5)})
+    assert reconstructed_indices({"geometry": "only"}, recon, 5) == [0, 2, 3]
+    auto = {"geometry": "auto", "colmap_used": True, "colmap_contradicted": [2]}
+    assert reconstructed_indices(auto, recon, 6) == [0, 3, 5]
+    assert reconstructed_indices({**auto, "colmap_used": False}, recon, 6) == []
+    assert reconstructed_indices({"geometry": "off"}, recon, 6) == []
+    assert reconstructed_indices({"geometry": "only"}, None, 6) == []

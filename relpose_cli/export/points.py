@@ -68,6 +68,22 @@ def object_frame(R_model: np.ndarray, t_model: np.ndarray, R_final: np.ndarray,
     return A, c, distance / mean
 
 
+def reconstructed_indices(settings: dict, recon, n: int) -> list[int]:
+    """The images whose final rotation is the reconstruction's, from a `SolveResult`'s settings
+    and the `colmap_engine.Reconstruction` it used: under --geometry only every registered one;
+    under auto, when the hybrid kept the geometry (`colmap_used`), the registered ones the
+    learned model did not contradict; else none."""
+    if recon is None:
+        return []
+    registered = sorted(k for k in recon.rotations if 0 <= k < n)
+    if settings.get("geometry") == "only":
+        return registered
+    if settings.get("geometry") == "auto" and settings.get("colmap_used"):
+        dropped = set(settings.get("colmap_contradicted") or [])
+        return [k for k in registered if k not in dropped]
+    return []
+
+
 def geometry_cameras(cams: Cameras, sparse: SparseModel | None,
                      from_reconstruction: Sequence[int], distance: float = 1.0,
                      groups: Sequence[int] | None = None) -> tuple[Cameras, list[dict]]:
