@@ -14,7 +14,10 @@ so a change of the machine's load hits both alike, and the load average is print
 run. --pythonpath runs another checkout's package (e.g. the main branch, for the numbers before
 the change); --solve-args adds options to every solve (`--geometry only` leaves out the torch
 import and the model, whose memory otherwise dominates the peak). Prints per size the mean
-and standard error over the runs and the 48/12 ratios.
+and standard error over the runs and the 48/12 ratios. --steps also times, each in a fresh
+process, the two steps that decode the photos: the network crops (`folder.load_crops`, whole
+images, 160 px) and the reconstruction (`colmap_engine.reconstruct`), with their own peak
+memory above the process's start.
 """
 
 from __future__ import annotations
@@ -90,6 +93,36 @@ def run(folder: Path, out: Path, pythonpath: str | None, extra: list[str]
     return int(line[1]) / 1024, float(line[2]), float(line[3]) + float(line[4]), acc
 
 
+STEP = """
+import resource, sys, time
+from relpose_cli.data.folder import load_crops, load_photo_set
+from relpose_cli.inference.colmap_engine import reconstruct
+step, folder = sys.argv[1], sys.argv[2]
+ps = load_photo_set(folder, box="whole")
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+t, c = time.perf_counter(), time.process_time()
+if step == "crops":
+    load_crops(ps, 160)
+else:
+    reconstruct(ps.paths, ps.sizes, orientations=ps.orientations)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(time.perf_counter() - t, time.process_time() - c, peak - base)
+"""
+
+
+def run_step(step: str, folder: Path, pythonpath: str | None) -> tuple[float, float, float]:
+    """(wall s, CPU s, peak MiB above the start) of one photo-decoding step, fresh process."""
+    env = dict(os.environ)
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
+    res = subprocess.run([sys.executable, "-c", STEP, step, str(folder)], capture_output=True,
+                         text=True, env=env)
+    if res.returncode != 0:
+        raise SystemExit(f"step {step} failed:\n{res.stderr[-3000:]}")
+    wall, cpu, peak = (float(v) for v in res.stdout.split()[-3:])
+    return wall, cpu, peak
+
+
 def _mean_se(xs: list[float]) -> str:
     m = statistics.fmean(xs)
     se = statistics.stdev(xs) / math.sqrt(len(xs)) if len(xs) > 1 else float("nan")
@@ -105,6 +138,7 @@ def main() -> None:
     ap.add_argument("--tmp", type=Path, default=Path("/tmp/relpose-large"))
     ap.add_argument("--pythonpath", default=None)
     ap.add_argument("--solve-args", default="", help="more `relpose solve` options")
+    ap.add_argument("--steps", action="store_true", help="also time the decoding steps alone")
     args = ap.parse_args()
     if not args.folder.is_dir():
         raise SystemExit(f"photo folder not found: {args.folder}")
@@ -136,6 +170,15 @@ def main() -> None:
 
     print(f"48MP / 12MP: memory {ratio('mem')}, wall time {ratio('time')}, CPU time "
           f"{ratio('cpu')} (target <= 1.3x); load now {os.getloadavg()[0]:.2f}")
+    if not args.steps:
+        return
+    print("\nsteps alone (mean ± se over the runs): wall s, CPU s, peak MiB above the start")
+    for step in ("crops", "reconstruct"):
+        for label, folder in sets.items():
+            rows = [run_step(step, folder, args.pythonpath) for _ in range(args.runs)]
+            cols = [_mean_se([r[i] for r in rows]) for i in range(3)]
+            print(f"{step:11} {label}: wall {cols[0]} s, CPU {cols[1]} s, peak {cols[2]} MiB "
+                  f"(load {os.getloadavg()[0]:.2f})", flush=True)
 
 
 if __name__ == "__main__":
