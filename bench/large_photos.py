@@ -139,16 +139,19 @@ def main() -> None:
     ap.add_argument("--pythonpath", default=None)
     ap.add_argument("--solve-args", default="", help="more `relpose solve` options")
     ap.add_argument("--steps", action="store_true", help="also time the decoding steps alone")
+    ap.add_argument("--steps-only", action="store_true", help="only the decoding steps")
     args = ap.parse_args()
     if not args.folder.is_dir():
         raise SystemExit(f"photo folder not found: {args.folder}")
     sets = build(args.folder, args.n, args.tmp)
     stats: dict[str, dict[str, list[float]]] = {k: {"mem": [], "time": [], "cpu": []}
                                                 for k in sets}
+    if args.steps_only:
+        args.steps = True
     print(f"{args.n} photos of {args.folder.name}; package from "
           f"{args.pythonpath or 'the installed checkout'}; {os.cpu_count()} cores; solve "
           f"options: {args.solve_args or 'default'}")
-    for r in range(args.runs):
+    for r in range(0 if args.steps_only else args.runs):
         for label, folder in sets.items():
             load = os.getloadavg()[0]
             mem, wall, cpu, acc = run(folder, args.tmp / f"cams_{label}.json",
@@ -158,6 +161,14 @@ def main() -> None:
             stats[label]["cpu"].append(cpu)
             print(f"run {r + 1} {label}: peak {mem:7.0f} MiB, wall {wall:6.1f} s, CPU {cpu:6.1f}"
                   f" s, load {load:.2f}  {acc}", flush=True)
+    if args.steps_only:
+        _steps(args, sets)
+    else:
+        _summary(args, stats, sets)
+
+
+def _summary(args, stats: dict, sets: dict[str, Path]) -> None:
+    """The solve table and ratios, then the steps when asked."""
     print(f"\n{'':6} {'peak MiB (mean ± se)':>22} {'wall s (mean ± se)':>22} "
           f"{'CPU s (mean ± se)':>22}")
     for label, s in stats.items():
@@ -170,8 +181,12 @@ def main() -> None:
 
     print(f"48MP / 12MP: memory {ratio('mem')}, wall time {ratio('time')}, CPU time "
           f"{ratio('cpu')} (target <= 1.3x); load now {os.getloadavg()[0]:.2f}")
-    if not args.steps:
-        return
+    if args.steps:
+        _steps(args, sets)
+
+
+def _steps(args, sets: dict[str, Path]) -> None:
+    """Each photo-decoding step alone, per size."""
     print("\nsteps alone (mean ± se over the runs): wall s, CPU s, peak MiB above the start")
     for step in ("crops", "reconstruct"):
         for label, folder in sets.items():
