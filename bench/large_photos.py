@@ -85,7 +85,8 @@ def run(folder: Path, out: Path, pythonpath: str | None, extra: list[str]
         env["PYTHONPATH"] = pythonpath
     cmd = ["/usr/bin/time", "-f", "TIME %M %e %U %S", sys.executable, "-m", "relpose_cli", "solve",
            str(folder), "--out", str(out), *extra]
-    res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    # cwd: not a checkout, so `python -m` imports the package PYTHONPATH names, not the cwd's
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=out.parent)
     if res.returncode != 0:
         raise SystemExit(f"failed: {' '.join(cmd)}\n{res.stderr[-3000:]}")
     line = [ln for ln in res.stderr.splitlines() if ln.startswith("TIME ")][-1].split()
@@ -95,6 +96,8 @@ def run(folder: Path, out: Path, pythonpath: str | None, extra: list[str]
 
 STEP = """
 import resource, sys, time
+import relpose_cli
+print(relpose_cli.__file__, file=sys.stderr)
 from relpose_cli.data.folder import load_crops, load_photo_set
 from relpose_cli.inference.colmap_engine import reconstruct
 step, folder = sys.argv[1], sys.argv[2]
@@ -116,7 +119,7 @@ def run_step(step: str, folder: Path, pythonpath: str | None) -> tuple[float, fl
     if pythonpath:
         env["PYTHONPATH"] = pythonpath
     res = subprocess.run([sys.executable, "-c", STEP, step, str(folder)], capture_output=True,
-                         text=True, env=env)
+                         text=True, env=env, cwd=folder.parent)
     if res.returncode != 0:
         raise SystemExit(f"step {step} failed:\n{res.stderr[-3000:]}")
     wall, cpu, peak = (float(v) for v in res.stdout.split()[-3:])
@@ -148,9 +151,12 @@ def main() -> None:
                                                 for k in sets}
     if args.steps_only:
         args.steps = True
-    print(f"{args.n} photos of {args.folder.name}; package from "
-          f"{args.pythonpath or 'the installed checkout'}; {os.cpu_count()} cores; solve "
-          f"options: {args.solve_args or 'default'}")
+    env = dict(os.environ, **({"PYTHONPATH": args.pythonpath} if args.pythonpath else {}))
+    package = subprocess.run([sys.executable, "-c", "import relpose_cli; print(relpose_cli."
+                              "__file__)"], capture_output=True, text=True, env=env,
+                             cwd=args.tmp).stdout.strip()
+    print(f"{args.n} photos of {args.folder.name}; package {package}; {os.cpu_count()} cores; "
+          f"solve options: {args.solve_args or 'default'}")
     for r in range(0 if args.steps_only else args.runs):
         for label, folder in sets.items():
             load = os.getloadavg()[0]
