@@ -187,3 +187,63 @@ def test_regression_baseline_trains_and_loads(tiny_cache, tmp_path):
     _run(*_train_args(tiny_cache, out, 2), "--model", "regression")
     model = load_regression(out / "last.pt")
     assert model.predict(torch.randn(2, 320), torch.randn(2, 320)).shape == (2, 3, 3)
+
+
+def test_bf16_autocast_step_keeps_rotations_fp32_and_is_close_to_fp32():
+    """Under autocast the network runs in bf16; the loss stays near the fp32 one and backprops."""
+    from relpose_cli.config import ModelConfig
+    from relpose_cli.model.relpose import RelPoseModel
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_size=64, spatial_channels=8, hidden=32, warp=True)
+    model = RelPoseModel(cfg, pretrained_backbone=False)
+    acts = model.backbone.trunk(torch.randn(6, 3, 64, 64)).detach()
+    R = random_rotations(6, torch.Generator().manual_seed(2))
+    for shared in (True, False):
+        step = TrainStep(model, shared_negatives=shared)
+        l32, _ = step(acts, R, 3, 16, healpix_grid(1), torch.Generator().manual_seed(3))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            l16, _ = step(acts, R, 3, 16, healpix_grid(1), torch.Generator().manual_seed(3))
+        assert torch.isfinite(l16) and abs(l16.item() - l32.item()) < 0.05
+        model.zero_grad()
+        l16.backward()
+        assert model.head.embed_query.weight.grad.abs().sum() > 0
+
+
+def test_time_limited_bf16_run_validates_at_its_last_step(tmp_path):
+    """A run ended by its time limit scores the validation pairs once more at its last step."""
+    from relpose_cli.train.data import cache_trunk, load_render_cache
+    from relpose_cli.train.trainer import TrainConfig, train
+
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "cache"
+    folder.mkdir()
+    R = random_rotations(32, torch.Generator().manual_seed(0)).numpy().reshape(8, 4, 3, 3)
+    np.savez_compressed(folder / "shard_00000.npz",
+                        images=rng.integers(0, 255, (8, 4, 32, 32, 3), dtype=np.uint8),
+                        rotations=R.astype(np.float32))
+    model = tiny_model()
+    bank = load_render_cache(folder)
+    cache_trunk(bank, model.backbone.trunk, model.image_size)
+    cfg = TrainConfig(steps=10**6, batch_sequences=2, views=3, candidates=16, candidates_final=16,
+                      val_every=10**6, val_pairs=4, ckpt_every=10**6, time_limit_min=0.02,
+                      precision="bf16")
+    train(model, bank, bank, tmp_path / "run", cfg)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    last = read_checkpoint(tmp_path / "run" / "last.pt")
+    assert rows[-1]["val_acc30"] != "" and int(rows[-1]["step"]) == last["extra"]["step"] > 0
+    best = read_checkpoint(tmp_path / "run" / "best.pt")
+    assert best["meta"]["train_config"]["precision"] == "bf16"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_device_or_fp16_without_cuda_is_one_line_error(tiny_cache, tmp_path):
+    from typer.testing import CliRunner
+
+    from relpose_cli.cli.app import app
+
+    for extra, message in ((["--device", "cuda"], "no CUDA device"),
+                           (["--precision", "fp16"], "needs a CUDA device")):
+        res = CliRunner().invoke(app, _train_args(tiny_cache, tmp_path / "x", 2) + extra)
+        assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "x").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -81,6 +82,16 @@ def command(
         int | None, typer.Option(help="Use at most this many training sequences.")
     ] = None,
     threads: Annotated[int, typer.Option(help="torch CPU threads per process.")] = 2,
+    device: Annotated[
+        str,
+        typer.Option(help="cpu, cuda, cuda:N or auto (CUDA when this machine has it); under "
+                     "torchrun each rank takes cuda:LOCAL_RANK."),
+    ] = "auto",
+    precision: Annotated[
+        str,
+        typer.Option(help="Of the training forward pass: fp32, bf16 or fp16 (autocast; fp16 "
+                     "needs CUDA and scales the loss). Validation is always fp32."),
+    ] = "fp32",
     model_kind: Annotated[
         str,
         typer.Option(
@@ -99,13 +110,20 @@ def command(
     from relpose_cli.model.weights import init_from
     from relpose_cli.train.curves import plot_learning_curve
     from relpose_cli.train.data import cache_trunk, load_render_cache
+    from relpose_cli.train.device import check_precision, resolve_device
     from relpose_cli.train.trainer import TrainConfig, _rank_world, init_distributed, train
 
     torch.set_num_threads(threads)
     if not data.is_dir():
         raise RelposeError(f"training data folder not found: {data}")
-    init_distributed()
+    dev = resolve_device(device)
+    check_precision(precision, dev)
+    init_distributed(cuda=dev.type == "cuda")
     rank, world = _rank_world()
+    if dev.type == "cuda" and world > 1:
+        dev = resolve_device(f"cuda:{os.environ.get('LOCAL_RANK', rank)}")
+    if dev.index is not None:
+        torch.cuda.set_device(dev)
     logging.basicConfig(
         level=logging.INFO if not quiet else logging.WARNING, format="%(asctime)s %(message)s"
     )
@@ -155,6 +173,8 @@ def command(
         ckpt_every=ckpt_every,
         time_limit_min=time_limit,
         seed=seed,
+        device=str(dev),
+        precision=precision,
     )
     meta = {
         "training_data": str(data),
@@ -162,10 +182,14 @@ def command(
         "images": len(bank.images) * world,
         "preset": preset_name,
     }
+    on = None if dev.type == "cpu" else dev
+    model.to(dev)
     with progress(quiet or rank != 0) as bar:
-        cache_trunk(bank, model.backbone.trunk, model.image_size, progress=bar)
+        cache_trunk(bank, model.backbone.trunk, model.image_size, progress=bar, device=on,
+                    batch=64 if on is None else 512)
         if val is not None:
-            cache_trunk(val, model.backbone.trunk, model.image_size, progress=bar)
+            cache_trunk(val, model.backbone.trunk, model.image_size, progress=bar, device=on,
+                        batch=64 if on is None else 512)
         last = train(model, bank, val, out, cfg, resume=resume, meta=meta, progress=bar)
     if rank == 0:
         plot_learning_curve(out / "log.csv", out / "curve.png")

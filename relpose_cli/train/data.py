@@ -6,7 +6,9 @@ OpenCV rotations; the trainer only sees a `SequenceBank`.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import os
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,7 +17,7 @@ import torch
 from torch import Tensor
 
 from relpose_cli.errors import RelposeError
-from relpose_cli.model.backbone import normalise_images
+from relpose_cli.model.backbone import IMAGENET_MEAN, IMAGENET_STD, normalise_images
 
 
 @dataclass
@@ -61,6 +63,39 @@ class SequenceBank:
         )
 
 
+def _read_shard(shard: Path) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
+    """(images (B, V, S, S, 3), rotations (B, V, 3, 3), categories, symmetry labels) of a shard."""
+    try:
+        with np.load(shard, allow_pickle=False) as z:
+            im, R = z["images"], z["rotations"]
+            cat = [str(c) for c in z["categories"]] if "categories" in z else ["?"] * len(im)
+            sym = [str(s) for s in z["symmetry"]] if "symmetry" in z else ["none"] * len(im)
+    except (OSError, KeyError, ValueError) as e:
+        raise RelposeError(f"cannot read render shard {shard}: {e}") from None
+    if im.ndim != 5 or R.shape != im.shape[:2] + (3, 3):
+        raise RelposeError(
+            f"render shard {shard}: images {im.shape} and rotations {R.shape} disagree"
+        )
+    return im, R, cat, sym
+
+
+def _shards_in_order(shards: list[Path], max_sequences: int | None) -> Iterator[tuple]:
+    """`_read_shard` of each shard in order: all of them on up to 8 threads (zlib releases the
+    GIL, so a cache of many shards decompresses that much faster), or one after the other until
+    `max_sequences` are read."""
+    if max_sequences:
+        n = 0
+        for shard in shards:
+            part = _read_shard(shard)
+            yield part
+            n += len(part[0])
+            if n >= max_sequences:
+                return
+        return
+    with ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1))) as pool:
+        yield from pool.map(_read_shard, shards)
+
+
 def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> SequenceBank:
     """Read every `.npz` shard of a render cache (images (B,V,S,S,3) uint8, rotations (B,V,3,3))."""
     folder = Path(folder)
@@ -72,18 +107,7 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> S
         )
     images, rots, seqs, cats, syms = [], [], [], [], []
     n = 0
-    for shard in shards:
-        try:
-            with np.load(shard, allow_pickle=False) as z:
-                im, R = z["images"], z["rotations"]
-                cat = [str(c) for c in z["categories"]] if "categories" in z else ["?"] * len(im)
-                sym = [str(s) for s in z["symmetry"]] if "symmetry" in z else ["none"] * len(im)
-        except (OSError, KeyError, ValueError) as e:
-            raise RelposeError(f"cannot read render shard {shard}: {e}") from None
-        if im.ndim != 5 or R.shape != im.shape[:2] + (3, 3):
-            raise RelposeError(
-                f"render shard {shard}: images {im.shape} and rotations {R.shape} disagree"
-            )
+    for im, R, cat, sym in _shards_in_order(shards, max_sequences):
         B, V = im.shape[:2]
         images.append(torch.from_numpy(im.reshape(B * V, *im.shape[2:])))
         rots.append(torch.from_numpy(R.reshape(B * V, 3, 3).astype(np.float32)))
@@ -91,8 +115,6 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> S
         cats += cat
         syms += [s != "none" for s in sym]
         n += B
-        if max_sequences and n >= max_sequences:
-            break
     seq = torch.cat(seqs)
     bank = SequenceBank(torch.cat(images), torch.cat(rots), seq, cats, torch.tensor(syms))
     if max_sequences and n > max_sequences:
@@ -101,24 +123,35 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> S
 
 
 def to_network_input(images: Tensor, size: int) -> Tensor:
-    """(M, S, S, 3) uint8 -> (M, 3, size, size) ImageNet-normalised float32."""
+    """(M, S, S, 3) uint8 -> (M, 3, size, size) ImageNet-normalised float32, on their device.
+
+    `normalise_images` arithmetic, with its mean and std made on the images' device."""
     x = images.permute(0, 3, 1, 2).float() / 255.0
     if x.shape[-1] != size:
         x = torch.nn.functional.interpolate(
             x, size=(size, size), mode="bilinear", antialias=True, align_corners=False
         )
-    return normalise_images(x)
+    if x.device.type == "cpu":
+        return normalise_images(x)
+    mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    return (x - mean) / std
 
 
 @torch.no_grad()
-def cache_trunk(bank: SequenceBank, trunk, size: int, batch: int = 64, progress=None) -> None:
-    """Run the frozen trunk once over every image and keep its activations in float16."""
+def cache_trunk(bank: SequenceBank, trunk, size: int, batch: int = 64, progress=None,
+                device: torch.device | str | None = None) -> None:
+    """Run the frozen trunk once over every image and keep its activations in float16.
+
+    device: where the trunk runs and the activations stay (the trunk module must be there
+    already); None = the CPU. Images travel as uint8 and are normalised there."""
     outs = []
     task = (
         progress.add_task("caching frozen features", total=len(bank.images)) if progress else None
     )
     for start in range(0, len(bank.images), batch):
-        x = to_network_input(bank.images[start : start + batch], size)
+        images = bank.images[start : start + batch]
+        x = to_network_input(images if device is None else images.to(device), size)
         outs.append(trunk(x).half())
         if progress:
             progress.advance(task, len(x))

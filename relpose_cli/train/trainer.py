@@ -4,6 +4,7 @@ CPU efficiency comes from three things, each measured (see MODEL_CARD.md): the f
 activations are computed once per image (`cache_trunk`); every step uses all ordered pairs of
 several views of a few sequences, so each image feature serves V-1 pairs; and the softmax runs
 over a random subset of the rigidly rotated equivolumetric grid, growing as training proceeds.
+On a GPU (`TrainConfig.device`) the same loop runs with the forward pass in mixed precision.
 Runs under `torchrun` (DDP, gloo on CPU / nccl on GPU) when the process group env is set.
 """
 
@@ -20,6 +21,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from relpose_cli.errors import RelposeError
 from relpose_cli.geometry.rotations import geodesic_distance, rotation_angle
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.log import logger
@@ -27,6 +29,7 @@ from relpose_cli.model.regression import RegressionModel, regression_loss, save_
 from relpose_cli.model.relpose import RelPoseModel
 from relpose_cli.model.weights import read_checkpoint, save_checkpoint
 from relpose_cli.train.data import SequenceBank, to_network_input
+from relpose_cli.train.device import autocast, check_precision, grad_scaler
 from relpose_cli.train.loss import candidate_rotations, nll_loss, shared_negatives
 
 
@@ -48,6 +51,11 @@ class TrainConfig:
     ckpt_every: int = 250
     time_limit_min: float = 0.0  # 0 = no limit
     seed: int = 0
+    device: str = "cpu"  # a torch device name: cpu, cuda, cuda:N
+    precision: str = "fp32"  # of the forward pass: fp32, bf16 or fp16 (train/device.py)
+
+
+MAX_BAD_STEPS = 100  # non-finite losses in a row that end a run as diverged
 
 
 class TrainStep(nn.Module):
@@ -85,22 +93,29 @@ class TrainStep(nn.Module):
         off = ii != jj
         gi = idx[:, ii[off]].reshape(-1)
         gj = idx[:, jj[off]].reshape(-1)
-        R_rel = R[gj] @ R[gi].transpose(-1, -2)  # R_j_from_i
+        shared = self.shared_negatives and candidates < grid.shape[0]
+        # Rotations stay fp32 under autocast: the positional encoding multiplies them by up to
+        # 2^7, and `warp_matrix` scatters in their dtype. Only the network runs in bf16/fp16.
+        with torch.autocast(feats.device.type, enabled=False):
+            R_rel = R[gj] @ R[gi].transpose(-1, -2)  # R_j_from_i
+            if shared and not isinstance(m, RegressionModel):
+                negatives = shared_negatives(grid, candidates - 1, generator)
+                negative_query = m.query_embedding(negatives)  # its warp weights too
+            elif not isinstance(m, RegressionModel):
+                cands = candidate_rotations(R_rel, grid, candidates, generator)
         if isinstance(m, RegressionModel):
             pred = m.predict(feats[gi], feats[gj])
-            return regression_loss(pred, R_rel), pred.detach()
-        if self.shared_negatives and candidates < grid.shape[0]:
+            return regression_loss(pred.float(), R_rel), pred.detach()
+        if shared:  # = pair_energies(pair, negatives) for the negatives
             pair = m.pair_embedding(feats[gi], feats[gj])
-            negatives = shared_negatives(grid, candidates - 1, generator)
             energies = torch.cat(
                 [
                     m.pair_energies(pair, R_rel[:, None]),
-                    m.pair_energies(pair, negatives),
+                    m.score(pair, negative_query),
                 ],
                 -1,
             )
         else:
-            cands = candidate_rotations(R_rel, grid, candidates, generator)
             energies = m.energies(feats[gi], feats[gj], cands)
         loss = nll_loss(energies)
         self.parts = {"nll": float(loss.detach())}
@@ -113,10 +128,14 @@ def _rank_world() -> tuple[int, int]:
     return 0, 1
 
 
-def init_distributed() -> bool:
-    """Join the torchrun process group when its environment is set (gloo on CPU, nccl on GPU)."""
+def init_distributed(cuda: bool | None = None) -> bool:
+    """Join the torchrun process group when its environment is set (gloo on CPU, nccl on GPU).
+
+    cuda: whether the ranks train on CUDA devices (default: whether this machine has one)."""
+    if cuda is None:
+        cuda = torch.cuda.is_available()
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ and not dist.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        backend = "nccl" if cuda else "gloo"
         dist.init_process_group(backend)
         return True
     return False
@@ -137,35 +156,47 @@ def evaluate_pairs(
     per_pair adds each pair's error and ground-truth rotation angle (the baseline), in degrees.
     shift > 0: features averaged over test-time shifts of each view
     (`inference.pairwise.encode_images`); 0 scores each view as trained and as `solve` does.
+    The network runs on the model's device, in fp32; on a GPU pairs are scored 16 at a time
+    (on the CPU one at a time, as always, so CPU numbers stay bit for bit those of before).
     """
     model.eval()
+    device = next(model.parameters()).device
+    grid = grid.cpu()
     pairs = bank.random_pairs(n_pairs, seed)
     ids = torch.tensor(sorted({v for p in pairs for v in p}))
     where = {int(v): k for k, v in enumerate(ids)}
     if shift > 0:
         from relpose_cli.inference.pairwise import encode_images
 
-        x = to_network_input(bank.images[ids], model.image_size)
+        x = to_network_input(bank.images[ids], model.image_size).to(device)
         feats = encode_images(model, x, batch=32, shift=shift)
     elif bank.trunk is not None:
-        feats = model.features_from_map(model.backbone.tail(bank.trunk[ids].float()))
+        trunk = bank.trunk[ids.to(bank.trunk.device)].to(device)
+        feats = model.features_from_map(model.backbone.tail(trunk.float()))
     else:
-        feats = model.encode(to_network_input(bank.images[ids], model.image_size))
+        feats = model.encode(to_network_input(bank.images[ids], model.image_size).to(device))
     regression = isinstance(model, RegressionModel)
-    q = None if regression else model.query_embedding(grid)
+    q = None if regression else model.query_embedding(grid.to(device))
+    chunk = 1 if device.type == "cpu" else 16
     errs, nll, baselines = [], [], []
-    for a, b in pairs:
-        fa, fb = feats[where[a]][None], feats[where[b]][None]
-        R_rel = bank.R[b] @ bank.R[a].T
-        baselines.append(float(rotation_angle(R_rel)) * 180 / math.pi)
+    for start in range(0, len(pairs), chunk):
+        batch = pairs[start : start + chunk]
+        fa = feats[[where[a] for a, _ in batch]]
+        fb = feats[[where[b] for _, b in batch]]
         if regression:
-            best = model.predict(fa, fb)[0]
+            outputs = model.predict(fa, fb).cpu()
         else:
-            e = model.score(model.pair_embedding(fa, fb), q)[0]
-            best = grid[e.argmax()]
-            gt_index = int((grid.reshape(-1, 9) @ R_rel.reshape(9)).argmax())
-            nll.append(float(-torch.log_softmax(e, 0)[gt_index]))
-        errs.append(float(geodesic_distance(best, R_rel)) * 180 / math.pi)
+            outputs = model.score(model.pair_embedding(fa, fb), q).cpu()
+        for (a, b), row in zip(batch, outputs, strict=True):
+            R_rel = bank.R[b] @ bank.R[a].T
+            baselines.append(float(rotation_angle(R_rel)) * 180 / math.pi)
+            if regression:
+                best = row
+            else:
+                best = grid[row.argmax()]
+                gt_index = int((grid.reshape(-1, 9) @ R_rel.reshape(9)).argmax())
+                nll.append(float(-torch.log_softmax(row, 0)[gt_index]))
+            errs.append(float(geodesic_distance(best, R_rel)) * 180 / math.pi)
     errs_t = torch.tensor(errs)
     out = {
         "acc15": float((errs_t < 15).float().mean()),
@@ -204,14 +235,24 @@ def train(
     meta: dict | None = None,
     progress=None,
 ) -> Path:
-    """Train `model` in place; write `last.pt`, `best.pt`, `log.csv` under `out_dir`."""
+    """Train `model` in place; write `last.pt`, `best.pt`, `log.csv` under `out_dir`.
+
+    The model, the cached trunk activations and the rotations move to `cfg.device`; the forward
+    pass runs in `cfg.precision` (`train/device.py`). A run ended by its time limit validates
+    once more at its last step, so best.pt also covers the end of the run.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rank, world = _rank_world()
+    device = torch.device(cfg.device)
+    check_precision(cfg.precision, device)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
-    grid = healpix_grid(3)
+    model.to(device)
+    grid = healpix_grid(3).to(device)
     eval_grid = healpix_grid(3)
+    trunk_all = train_bank.trunk.to(device)
+    R_all = train_bank.R.to(device)
 
     for p in model.parameters():
         p.requires_grad_(False)
@@ -223,6 +264,7 @@ def train(
         [{"params": tail, "lr": cfg.lr * cfg.backbone_lr_scale}, {"params": head, "lr": cfg.lr}],
         weight_decay=cfg.weight_decay,
     )
+    scaler = grad_scaler(device, cfg.precision)
     base_lrs = [grp["lr"] for grp in opt.param_groups]
     step, best, elapsed0 = 0, -1.0, 0.0
     if resume:
@@ -239,7 +281,8 @@ def train(
     step_module = TrainStep(model, cfg.shared_negatives)
     runner: nn.Module = step_module
     if world > 1:
-        runner = nn.parallel.DistributedDataParallel(runner)
+        ids = [device.index] if device.type == "cuda" else None
+        runner = nn.parallel.DistributedDataParallel(runner, device_ids=ids)
     log_path = out / "log.csv"
     new_log = not log_path.exists() or not resume
     fields = [
@@ -273,6 +316,7 @@ def train(
     )
     run_meta = dict(meta or {}, train_config=asdict(cfg), world_size=world)
     ema_loss, ema_parts, t_last, pairs_done = None, {}, time.time(), 0
+    bad_steps, k, validated = 0, cfg.candidates, -1
 
     def checkpoint(name: str) -> None:
         if rank == 0 and isinstance(model, RegressionModel):
@@ -290,9 +334,30 @@ def train(
                 },
             )
 
+    def validate(row: dict | None) -> dict:
+        """Score the validation pairs, keep best.pt, and return the log row with the scores."""
+        nonlocal best, validated
+        metrics = evaluate_pairs(model, val_bank, cfg.val_pairs, eval_grid, seed=1)
+        validated = step
+        row = row or {
+            "step": step,
+            "elapsed_s": round(elapsed0 + time.time() - t_start, 1),
+            "loss": round(ema_loss, 4) if ema_loss is not None else "",
+            "candidates": k,
+        }
+        row.update({f"val_{key}": round(v, 4) for key, v in metrics.items()})
+        logger.info("step %d: %s", step, metrics)
+        if metrics["acc30"] + metrics["acc15"] > best:
+            best = metrics["acc30"] + metrics["acc15"]
+            checkpoint("best.pt")
+        return row
+
     while step < cfg.steps:
         if cfg.time_limit_min and (elapsed0 + time.time() - t_start) > cfg.time_limit_min * 60:
             logger.info("time limit reached at step %d", step)
+            if val_bank is not None and rank == 0 and validated != step and step > 0:
+                writer.writerow(validate(None))
+                logf.flush()
             break
         model.train()
         model.backbone.eval()  # frozen BatchNorm statistics: batches are small and correlated
@@ -306,24 +371,40 @@ def train(
         for s in seqs.tolist():
             v = train_bank.views_of(s)
             rows.append(v[torch.randperm(len(v), generator=gen)[:V]])
-        rows = torch.cat(rows)
-        loss, _ = runner(train_bank.trunk[rows], train_bank.R[rows], V, k, grid, gen)
+        rows = torch.cat(rows).to(device)
+        with autocast(device, cfg.precision):
+            loss, _ = runner(trunk_all[rows], R_all[rows], V, k, grid, gen)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(tail + head, 5.0)
-        opt.step()
+        scaler.scale(loss).backward()
+        loss_value = float(loss.detach())
+        if math.isfinite(loss_value):
+            bad_steps = 0
+            scaler.unscale_(opt)
+            torch.nn.utils.clip_grad_norm_(tail + head, 5.0)
+            scaler.step(opt)
+            scaler.update()
+        else:  # skip the update: one bad batch must not poison the weights
+            bad_steps += 1
+            if scaler.is_enabled():
+                scaler.update(scaler.get_scale() / 2)
+            if bad_steps >= MAX_BAD_STEPS:
+                logf.close()
+                raise RelposeError(
+                    f"training diverged: {bad_steps} non-finite losses in a row at step {step} "
+                    f"({cfg.precision}); best.pt holds the best validated weights"
+                )
         step += 1
         pairs_done += cfg.batch_sequences * V * (V - 1)
-        loss_value = float(loss.detach())
-        ema_loss = loss_value if ema_loss is None else 0.98 * ema_loss + 0.02 * loss_value
-        for key, v in step_module.parts.items():
-            ema_parts[key] = v if key not in ema_parts else 0.98 * ema_parts[key] + 0.02 * v
-        if task is not None:
+        if math.isfinite(loss_value):
+            ema_loss = loss_value if ema_loss is None else 0.98 * ema_loss + 0.02 * loss_value
+            for key, v in step_module.parts.items():
+                ema_parts[key] = v if key not in ema_parts else 0.98 * ema_parts[key] + 0.02 * v
+        if task is not None and ema_loss is not None:
             progress.update(
                 task, completed=step, description=f"training (loss {ema_loss:.3f}, K={k})"
             )
         row = None
-        if step % 50 == 0 and rank == 0:
+        if step % 50 == 0 and rank == 0 and ema_loss is not None:
             now = time.time()
             row = {
                 "step": step,
@@ -336,18 +417,7 @@ def train(
             }
             t_last, pairs_done = now, 0
         if val_bank is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
-            metrics = evaluate_pairs(model, val_bank, cfg.val_pairs, eval_grid, seed=1)
-            row = row or {
-                "step": step,
-                "elapsed_s": round(elapsed0 + time.time() - t_start, 1),
-                "loss": round(ema_loss, 4),
-                "candidates": k,
-            }
-            row.update({f"val_{key}": round(v, 4) for key, v in metrics.items()})
-            logger.info("step %d: %s", step, metrics)
-            if metrics["acc30"] + metrics["acc15"] > best:
-                best = metrics["acc30"] + metrics["acc15"]
-                checkpoint("best.pt")
+            row = validate(row)
         if row is not None:
             writer.writerow(row)
             logf.flush()
