@@ -42,6 +42,7 @@ class Solution:
     focal_source: str
     accuracy: dict[float, float] | None = None
     reconstruction: Any = None
+    fields: list[dict] | None = None  # per image: source, translation, camera (cams.json v2)
 
 
 def solve(
@@ -144,7 +145,15 @@ def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar) ->
                 j = pos[n]
                 cams.R[k], cams.t[k], cams.focal[k] = old.R[j], old.t[j], old.focal[j]
                 cams.confidence[k] = old.confidence[j]
-    return Solution(cams, photo_set, focal_source, gt_accuracy(photo_set, cams.R), recon)
+    from relpose_cli.export.points import geometry_cameras, reconstructed_indices
+    from relpose_cli.inference.colmap_images import camera_groups
+
+    from_rec = reconstructed_indices(res.settings, recon, len(photo_set)) if old is None else []
+    cams, fields = geometry_cameras(cams, recon.sparse if recon is not None else None, from_rec,
+                                    distance, camera_groups(photo_set.sizes,
+                                                            photo_set.camera_models))
+    return Solution(cams, photo_set, focal_source, gt_accuracy(photo_set, cams.R), recon,
+                    fields)
 
 
 @dataclass
@@ -224,6 +233,7 @@ def export(
     shared_camera: bool = False,
     binary: bool = False,
     source: str | Path | None = None,
+    points: bool = True,
 ) -> Path:
     """Write `cameras` for another tool -> the path written.
 
@@ -232,6 +242,9 @@ def export(
     relative to `images_root`) | plot (PNG; thumbnails from `images_root`) | html (a page with
     the frusta, each photo and its box: photos from `images_root`, else beside `source`, the
     cams.json whose boxes it shows). scale: frustum size (default from the camera spread).
+    colmap with a cams.json `source`: one camera per camera group of its images and, when
+    `points` and `relpose solve` kept the geometry's model beside it (`<stem>.sparse/`), the 2D
+    points and points3D triangulated with the cameras (`export.points.colmap_extras`).
     """
     out = Path(out)
     root = Path(images_root) if images_root is not None else None
@@ -241,8 +254,11 @@ def export(
         return write_cameras(cameras, out)
     if to == "colmap":
         from relpose_cli.export.colmap import write_colmap
+        from relpose_cli.export.points import colmap_extras
 
-        return write_colmap(cameras, out, shared_camera=shared_camera, binary=binary)
+        groups, pts = colmap_extras(cameras, Path(source) if source else None, points)
+        return write_colmap(cameras, out, shared_camera=shared_camera, binary=binary,
+                            groups=groups, points=pts)
     if to == "ply":
         from relpose_cli.export.ply import write_ply
 
@@ -360,7 +376,7 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar):
         start = float(np.median(prior))
     boxes, masks = keypoint_region(photo_set)
     recon = reconstruct(photo_set.paths, photo_set.sizes, boxes, photo_set.orientations,
-                        seed=seed, masks=masks, focal=start)
+                        seed=seed, masks=masks, focal=start, models=photo_set.camera_models)
     bar.update(task, total=1, completed=1)
     return recon
 

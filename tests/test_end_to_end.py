@@ -22,7 +22,7 @@ def test_solve_sample_set_with_bundled_model_then_export(tmp_path):
     assert res.exit_code == 0, res.output
     assert "Acc@15" in res.output  # the sample set carries cameras_gt.json
     doc = json.loads(out.read_text())
-    assert doc["format"] == "relpose.cameras/1"
+    assert doc["format"] == "relpose.cameras/2"
     names = sorted(p.name for p in (SAMPLE / "images").iterdir())
     assert [im["name"] for im in doc["images"]] == names
     assert doc["model"]["name"] == BUNDLED.name

@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from typer.testing import CliRunner
 
+from relpose_cli.cli.app import app
 from relpose_cli.export.json_io import (
     read_cameras,
     read_image_fields,
@@ -286,3 +288,26 @@ def test_reconstructed_indices_follow_the_solve_settings():
     assert reconstructed_indices({**auto, "colmap_used": False}, recon, 6) == []
     assert reconstructed_indices({"geometry": "off"}, recon, 6) == []
     assert reconstructed_indices({"geometry": "only"}, None, 6) == []
+
+
+def test_solve_keeps_points_for_colmap(walk_around, tmp_path):
+    import pycolmap
+
+    folder, names, _, _ = walk_around
+    out = tmp_path / "cams.json"
+    res = CliRunner().invoke(app, ["solve", str(folder), "--out", str(out), "-q", "--colmap",
+                              str(tmp_path / "sparse")])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    kinds = [im["translation"] for im in doc["images"]]
+    assert kinds.count("reconstruction") >= 6, kinds
+    assert (tmp_path / "cams.sparse" / "points3D.txt").is_file()
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse"))
+    rec.update_point_3d_errors()
+    assert rec.num_points3D() > 100 and rec.compute_mean_reprojection_error() < 2.0
+    C = np.array([-np.array(im["R_cam_from_world"]).T @ im["t"] for im in doc["images"]])
+    assert np.allclose(np.linalg.norm(C, axis=1).mean(), 1.0, atol=1e-6)  # mean distance d
+    # geometry off afterwards: the stale model goes
+    res = CliRunner().invoke(app, ["solve", str(folder), "--out", str(out), "-q",
+                                   "--geometry", "off"])
+    assert res.exit_code == 0 and not (tmp_path / "cams.sparse").exists()

@@ -1,12 +1,15 @@
 """Frames of a video: spread over the clip, the sharpest of each stretch, rotation applied."""
 
+import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from PIL import Image
+from typer.testing import CliRunner
 
+from relpose_cli.cli.app import app
 from relpose_cli.data.folder import load_photo_set
 from relpose_cli.data.video import (
     default_frames_dir,
@@ -133,3 +136,20 @@ def test_bad_input_is_one_clear_error(clip, tmp_path):
         extract_frames(path, 3, mixed)
     assert default_frames_dir(path, tmp_path / "out" / "cams.json") == (
         tmp_path / "out" / "clip_frames")
+
+
+def test_solve_a_video(clip, tmp_path):
+    path, sharp = clip
+    out = tmp_path / "out" / "cams.json"
+    out.parent.mkdir()
+    res = CliRunner().invoke(app, ["solve", str(path), "--frames", "6", "--out", str(out), "-q",
+                              "--geometry", "off"])
+    assert res.exit_code == 0, res.output
+    frames = sorted(p.name for p in (tmp_path / "out" / "clip_frames").iterdir())
+    assert frames == [f"frame_{i:06d}.jpg" for i in sharp]
+    doc = json.loads(out.read_text())
+    assert [im["name"] for im in doc["images"]] == frames
+    assert doc["format"] == "relpose.cameras/2"
+    assert {im["translation"] for im in doc["images"]} == {"object-facing"}
+    res = CliRunner().invoke(app, ["solve", str(path), "--out", str(out), "-q"])
+    assert res.exit_code == 2 and "--frames" in res.output

@@ -7,10 +7,10 @@ from typing import Annotated
 
 import typer
 
+from relpose_cli import api
 from relpose_cli.cli.common import console, handle_errors
 from relpose_cli.errors import RelposeError
 from relpose_cli.geometry.cameras import Cameras
-from relpose_cli.log import logger
 
 WRITERS = ("json", "colmap", "ply", "nerfstudio", "plot", "html")
 READERS = ("json", "colmap")
@@ -41,56 +41,6 @@ def _check_out(out: Path, to: str, force: bool) -> None:
         raise RelposeError(f"{out} exists (use --force to overwrite)")
     if not out.parent.is_dir():
         raise RelposeError(f"cannot write {out}: folder {out.parent} does not exist")
-
-
-def _write(cams: Cameras, to: str, out: Path, shared_camera: bool, binary: bool,
-           scale: float | None, images_root: Path | None, source: Path | None = None,
-           points: bool = True) -> Path:
-    if to == "json":
-        from relpose_cli.export.json_io import write_cameras
-
-        return write_cameras(cams, out)
-    if to == "colmap":
-        from relpose_cli.export.colmap import write_colmap
-        from relpose_cli.export.points import colmap_extras
-
-        groups, pts = colmap_extras(cams, source, points)
-        return write_colmap(cams, out, shared_camera=shared_camera, binary=binary,
-                            groups=groups, points=pts)
-    if to == "ply":
-        from relpose_cli.export.ply import write_ply
-
-        return write_ply(cams, out, scale=scale)
-    if to == "nerfstudio":
-        from relpose_cli.export.nerfstudio import write_transforms
-
-        return write_transforms(cams, out, images_root=images_root)
-    if to == "plot":
-        from relpose_cli.export.plots import load_thumbnails, write_plot
-
-        thumbs = load_thumbnails(cams, images_root) if images_root is not None else None
-        return write_plot(cams, out, scale=scale, thumbnails=thumbs)
-    return _write_html(cams, out, scale, images_root, source)
-
-
-def _write_html(cams: Cameras, out: Path, scale: float | None, images_root: Path | None,
-                source: Path | None) -> Path:
-    """The HTML viewer with each photo's thumbnail and box beside the frusta: photos from
-    --images-root, else from beside cams.json; boxes from cams.json (`box`, `box_source`)."""
-    from relpose_cli.export.html import write_html
-    from relpose_cli.export.json_io import read_image_boxes
-    from relpose_cli.export.plots import load_thumbnails
-
-    if images_root is not None and not images_root.is_dir():
-        raise RelposeError(f"--images-root {images_root} is not a folder")
-    boxes = read_image_boxes(source) if source is not None and source.is_file() else {}
-    root = images_root if images_root is not None else (
-        source.parent if source is not None and source.is_file() else None)
-    thumbs = load_thumbnails(cams, root, max_side=256) if root is not None else {}
-    if len(thumbs) < len(cams):
-        logger.info("photos found for %d of %d cameras in %s (see --images-root)",
-                    len(thumbs), len(cams), root)
-    return write_html(cams, out, scale=scale, thumbnails=thumbs, boxes=boxes)
 
 
 @handle_errors
@@ -152,6 +102,7 @@ def command(
         raise RelposeError(f"--scale must be positive, got {scale}")
     cams = _read(source, kind)
     _check_out(out, to, force)
-    path = _write(cams, to, out, shared_camera, binary, scale, images_root,
-                  source if kind == "json" else None, points)
+    path = api.export(cams, to, out, scale=scale, images_root=images_root,
+                      shared_camera=shared_camera, binary=binary,
+                      source=source if kind == "json" else None, points=points)
     console.print(f"wrote {to} ({len(cams)} cameras) to {path}", highlight=False)

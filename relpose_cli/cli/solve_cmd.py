@@ -54,7 +54,8 @@ def _report(cams, acc: dict[float, float] | None, focal_source: str) -> None:
 
 @handle_errors
 def command(
-    folder: Annotated[Path, typer.Argument(help="Photo folder (images directly or in images/).")],
+    folder: Annotated[Path, typer.Argument(help="Photo folder (images directly or in images/), "
+                                                "or a video (with --frames).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output cams.json (required).")],
     method: Annotated[
         str, typer.Option(help="sequential | mst | coordinate-ascent | gradient-ascent.")
@@ -116,12 +117,22 @@ def command(
                      "off = learned only; only = the reconstruction alone (no model; images it "
                      "leaves out keep the identity)."),
     ] = "auto",
+    frames: Annotated[
+        int | None, typer.Option(help="Video: take N frames spread over the clip, each the "
+                                      "sharpest of its stretch.")
+    ] = None,
+    frames_dir: Annotated[
+        Path | None, typer.Option(help="Video: where the frames are written (default "
+                                       "<clip>_frames/ beside --out).")
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
     """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""
     from relpose_cli import api
     from relpose_cli.data.folder import image_boxes, write_bboxes
+    from relpose_cli.data.video import frames_folder, is_video
     from relpose_cli.export.json_io import write_cameras
+    from relpose_cli.inference.sparse_model import keep_sparse
 
     geometry = {"colmap": "auto"}.get(geometry, geometry)  # the name it had while experimental
     opts = SolveOptions(method=method, seed=seed, iterations=iterations, samples=samples,
@@ -133,15 +144,20 @@ def command(
     _check_parent(colmap, "COLMAP folder")
     if colmap is not None and colmap.exists() and not colmap.is_dir():
         raise RelposeError(f"--colmap {colmap} exists and is not a folder")
+    if is_video(folder):  # a clip: its frames are the photos (`--frames N`, `--frames-dir`)
+        if frames is None:
+            raise RelposeError(f"{folder} is a video: give --frames N (3 or more)")
+        folder = frames_folder(folder, frames, frames_dir, out)
     with progress(quiet) as bar:
         sol = api.solve(folder, opts, weights=weights, focal=focal, distance=distance,
                         bboxes=bboxes, masks=masks, box=box, register=register, progress=bar)
     cams = sol.cameras
-    write_cameras(cams, out, boxes=image_boxes(sol.photos))
+    write_cameras(cams, out, boxes=image_boxes(sol.photos), fields=sol.fields)
+    keep_sparse(sol.reconstruction.sparse if sol.reconstruction is not None else None, out)
     if save_boxes is not None:
         write_bboxes(sol.photos, save_boxes)
     if colmap is not None:
-        api.export(cams, "colmap", colmap)
+        api.export(cams, "colmap", colmap, source=out)
     if ply is not None:
         api.export(cams, "ply", ply)
     if not quiet:

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageOps
 
-from relpose_cli.data.images import UNREADABLE, Box, _to_rgb8, image_info
+from relpose_cli.data.images import UNREADABLE, Box, _to_rgb8, image_info, unreadable
 from relpose_cli.errors import RelposeError
 from relpose_cli.log import logger
 
@@ -93,7 +93,7 @@ def read_small(path: str | Path, side: int = WORK_SIDE) -> SmallImage:
             except Exception:  # a broken EXIF block: keep the stored orientation, like read_image
                 small = im.copy()
     except UNREADABLE as e:
-        raise RelposeError(f"cannot read image {path}: not a readable JPEG/PNG ({e})") from None
+        raise unreadable(path, e) from None
     small = Image.fromarray(_to_rgb8(small))
     small.thumbnail((side, side), Image.Resampling.BILINEAR)
     return SmallImage(np.asarray(small, dtype=np.uint8).copy(), int(width), int(height))
