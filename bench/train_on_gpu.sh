@@ -56,6 +56,7 @@ BUNDLED=relpose_cli/weights/relpose-lite0-synthetic.pt
 rm -rf "$WORK/train" "$WORK/val" "$WORK/run"
 mkdir -p "$WORK" "$OUT"
 exec > >(tee "$OUT/run.log") 2>&1
+TEE=$!
 export PYTHONUNBUFFERED=1
 stamp() { echo "[$(($(date +%s) - T0)) s] $*"; }
 
@@ -70,12 +71,12 @@ if [ "$MODE" = gpu ]; then
   EVAL_ARGS=(--pairs 600 --device cuda)
   MIN_SHARDS=8
 else
-  WORKERS=2; VAL_WORKERS=1; TRAIN_SEQ=8; VAL_SEQ=4; VIEWS=4; SHARD=4
+  WORKERS=2; VAL_WORKERS=1; TRAIN_SEQ=6; VAL_SEQ=3; VIEWS=3; SHARD=3
   RENDER_S=120; POST_S=0
-  TRAIN_ARGS=(--device cpu --precision fp32 --steps 3 --batch-sequences 2 --views 4
+  TRAIN_ARGS=(--device cpu --precision fp32 --steps 3 --batch-sequences 2 --views 3
     --candidates 32 --candidates-final 64 --final-fraction 0.5 --lr 1e-3 --val-every 3
-    --val-pairs 4 --ckpt-every 1000 --threads 2)
-  EVAL_ARGS=(--pairs 6 --device cpu --threads 2)
+    --val-pairs 3 --ckpt-every 1000 --threads 2)
+  EVAL_ARGS=(--pairs 4 --device cpu --threads 2)
   MIN_SHARDS=1
 fi
 stamp "mode $MODE, work $WORK, out $OUT"
@@ -199,3 +200,5 @@ json.dump({"mode": "$MODE", "minutes_asked": $MINUTES, "time_limit_min": $LIMIT,
           open(sys.argv[1], "w"), indent=1)
 EOF
 stamp "done: $(ls "$OUT" | tr '\n' ' ')"
+exec >&- 2>&-  # run.log is complete before the command returns
+wait "$TEE" 2>/dev/null || true
