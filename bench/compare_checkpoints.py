@@ -40,12 +40,13 @@ from relpose_cli.model.weights import load_model  # noqa: E402
 from relpose_cli.train.data import cache_trunk, load_render_cache  # noqa: E402
 from relpose_cli.train.trainer import evaluate_pairs  # noqa: E402
 
-# the commands RESULTS.md records for the caches of its later stages ("d17")
+# the commands RESULTS.md records for the caches of its later stages ("d17"), less --depth, which
+# the renderer no longer has: the images and rotations are the same without it (checked)
 RENDER = {
     "d17_val": "--split val --sequences 96 --views 6 --size 160 --seed 31 --sphere 0.2 "
-               "--mesh-fraction 0.5 --shard-size 32 --depth --workers 2",
+               "--mesh-fraction 0.5 --shard-size 32 --workers 2",
     "d17_test": "--split test --sequences 128 --views 6 --size 160 --seed 32 --sphere 0.2 "
-                "--mesh-fraction 0.5 --shard-size 32 --depth --workers 2",
+                "--mesh-fraction 0.5 --shard-size 32 --workers 2",
 }
 PHOTOS = ROOT.parent / "shared" / "photos" / "posed" / "gold_cape"
 
