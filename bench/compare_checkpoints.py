@@ -7,7 +7,7 @@
 1. Pairwise top-1 on the same random view pairs of a validation and a test render cache for
    every checkpoint (argmax over the 36,864-rotation grid, `trainer.evaluate_pairs`, seed
    `--seed`): Acc@15 / Acc@30, Acc@30 per band of the true relative rotation, median error and
-   the mean NLL of the ground truth's grid cell (`--shift` adds rows with test-time shifts).
+   the mean NLL of the ground truth's grid cell.
    A cache folder that is missing is rendered first with the command RESULTS.md records for it
    (`cache/d17_val`, `cache/d17_test`; about a minute each on 2 cores); `none` skips one.
 2. The learned-only solve (`relpose solve --geometry off`, the set's masks) of a posed photo set
@@ -84,7 +84,7 @@ def ensure_cache(folder: str) -> Path:
 
 
 def score_caches(names: list[str], caches: dict[str, str], pairs: int, seed: int,
-                 shifts: list[float], device: torch.device) -> dict:
+                 device: torch.device) -> dict:
     """{cache label: {checkpoint: evaluate_pairs result}}, printing one band table per cache."""
     grid = healpix_grid(3)
     results: dict = {}
@@ -99,16 +99,10 @@ def score_caches(names: list[str], caches: dict[str, str], pairs: int, seed: int
             with torch.no_grad():
                 cache_trunk(bank, model.backbone.trunk, model.image_size,
                             device=None if device.type == "cpu" else device)
-                for shift in shifts:
-                    m = evaluate_pairs(model, bank, pairs, grid, seed=seed, per_pair=True,
-                                       shift=shift)
-                    keys = {"checkpoint": w}
-                    if shifts != [0.0]:
-                        keys["test-time shift"] = f"{shift:g}"
-                    print("\n".join(band_lines(m, keys, first)), flush=True)
-                    first = False
-                    if shift == shifts[0]:
-                        results[label][w] = m
+                m = evaluate_pairs(model, bank, pairs, grid, seed=seed, per_pair=True)
+                print("\n".join(band_lines(m, {"checkpoint": w}, first)), flush=True)
+                first = False
+                results[label][w] = m
     return results
 
 
@@ -189,17 +183,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="where the pairwise scoring runs")
-    ap.add_argument("--shift", type=float, nargs="+", default=[0.0],
-                    help="test-time shifts (fraction of the crop side; 0 = one crop, as trained), "
-                    "one row per value and checkpoint")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     names = [args.against] + [w for w in args.weights if w != args.against]
     caches = {k: v for k, v in (("validation", args.val), ("test", args.test)) if v != "none"}
     print(f"# {args.weights[0]} against {args.against}\n\nload average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; device {args.device}")
-    scores = score_caches(names, caches, args.pairs, args.seed, args.shift,
-                          torch.device(args.device))
+    scores = score_caches(names, caches, args.pairs, args.seed, torch.device(args.device))
     if args.photos != "none":
         score_photos(names, Path(args.photos), [int(n) for n in args.ns.split(",")],
                      args.draws, args.seed)

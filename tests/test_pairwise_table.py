@@ -9,14 +9,11 @@ from relpose_cli.geometry.rotations import geodesic_distance, random_rotations
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.inference.options import SolveOptions
 from relpose_cli.inference.pairwise import (
-    TEST_SHIFT,
-    TEST_SHIFTS,
     GridTableScorer,
     ModelScorer,
     QuaternionIndex,
     compute_table,
     encode_images,
-    shifted,
 )
 from relpose_cli.inference.pipeline import estimate_rotations, pairwise_accuracy
 
@@ -123,30 +120,3 @@ def test_pipeline_on_fake_model_recovers_truth():
     res = estimate_rotations(model, fake_images(R), SolveOptions(method="coordinate-ascent"))
     err = torch.as_tensor(relative_rotation_errors(res.rotations, R))
     assert err.max() < 2.0  # model-scored refinement goes well below the grid's cell size
-
-
-def test_shifted_moves_content_and_fills_with_zero():
-    img = torch.zeros(1, 3, 10, 10)
-    img[0, :, 4, 5] = 1.0
-    right = shifted(img + 0.5, 1, 0, 2)
-    assert right[0, 0, 4, 7] == 1.5 and right[0, 0, 4, 5] == 0.5
-    assert (right[..., :2] == 0).all() and (right[..., 2:] != 0).all()
-    down = shifted(img, 0, -1, 3)  # dy = -1: up
-    assert down[0, 0, 1, 5] == 1.0 and down.sum() == 3.0
-    assert shifted(img, 1, 1, 0) is img
-
-
-def test_encode_images_averages_the_shifted_copies():
-    from relpose_cli.model.relpose import tiny_model
-
-    model = tiny_model()
-    images = torch.randn(3, 3, 32, 32, generator=torch.Generator().manual_seed(5))
-    with torch.no_grad():
-        plain = model.encode(images)
-        assert torch.allclose(encode_images(model, images), plain)
-        pixels = int(TEST_SHIFT * 32)
-        assert pixels >= 1
-        mean = torch.stack([model.encode(shifted(images, dx, dy, pixels))
-                            for dx, dy in TEST_SHIFTS]).mean(0)
-        got = encode_images(model, images, batch=2, shift=TEST_SHIFT)
-    assert torch.allclose(got, mean, atol=1e-6) and not torch.equal(got, plain)

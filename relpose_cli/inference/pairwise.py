@@ -28,8 +28,6 @@ from relpose_cli.inference.solvers.modes import top_modes
 
 ProgressFn = Callable[[int, int], None]
 MAX_BATCH = 1 << 16  # (pair, rotation) elements per MLP call: bounds memory to ~100 MB
-TEST_SHIFT = 0.08  # the best test-time shift on validation pairs, a fraction of the side
-TEST_SHIFTS = ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1))  # (dx, dy) in units of the shift
 
 
 def _quaternions(R: Tensor) -> np.ndarray:
@@ -118,36 +116,14 @@ class PairwiseTable:
         return GridTableScorer(self.grid, self.energies)
 
 
-def shifted(images: Tensor, dx: int, dy: int, pixels: int) -> Tensor:
-    """Network inputs (N, C, S, S) moved right by dx·pixels and down by dy·pixels; what comes
-    in from outside is 0, the mean colour of the normalised input."""
-    if pixels == 0 or (dx == 0 and dy == 0):
-        return images
-    p = pixels
-    padded = torch.nn.functional.pad(images, (p, p, p, p))
-    h, w = images.shape[-2:]
-    return padded[..., p - dy * p : p - dy * p + h, p - dx * p : p - dx * p + w]
-
-
 def encode_images(
     model, images: Tensor, batch: int = 8, progress: ProgressFn | None = None,
-    shift: float = 0.0,
 ) -> Tensor:
-    """Backbone features (N, C) of images (N, 3, S, S), computed once per image.
-
-    shift > 0: each image's features are the mean over TEST_SHIFTS copies of it moved by
-    `shift` of its side (whole pixels), a test-time ensemble over the crop's framing. Not used
-    by `solve`/`eval`: it lifts pairwise accuracy on renders but not the joint solves of real
-    photos (RESULTS.md "Test-time shifts", bench/test_time_shifts.py).
-    """
-    pixels = int(shift * images.shape[-1])
-    moves = TEST_SHIFTS if pixels > 0 else ((0, 0),)
+    """Backbone features (N, C) of images (N, 3, S, S), computed once per image."""
     out = []
     with torch.no_grad():
         for s in range(0, len(images), batch):
-            chunk = images[s : s + batch]
-            feats = [model.encode(shifted(chunk, dx, dy, pixels)) for dx, dy in moves]
-            out.append(torch.stack(feats).mean(0))
+            out.append(model.encode(images[s : s + batch]))
             if progress is not None:
                 progress(min(s + batch, len(images)), len(images))
     return torch.cat(out, 0)

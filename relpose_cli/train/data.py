@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from relpose_cli.errors import RelposeError
-from relpose_cli.model.backbone import IMAGENET_MEAN, IMAGENET_STD, normalise_images
+from relpose_cli.model.backbone import normalise_images
 
 
 @dataclass
@@ -123,19 +123,13 @@ def load_render_cache(folder: str | Path, max_sequences: int | None = None) -> S
 
 
 def to_network_input(images: Tensor, size: int) -> Tensor:
-    """(M, S, S, 3) uint8 -> (M, 3, size, size) ImageNet-normalised float32, on their device.
-
-    `normalise_images` arithmetic, with its mean and std made on the images' device."""
+    """(M, S, S, 3) uint8 -> (M, 3, size, size) ImageNet-normalised float32, on their device."""
     x = images.permute(0, 3, 1, 2).float() / 255.0
     if x.shape[-1] != size:
         x = torch.nn.functional.interpolate(
             x, size=(size, size), mode="bilinear", antialias=True, align_corners=False
         )
-    if x.device.type == "cpu":
-        return normalise_images(x)
-    mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-    return (x - mean) / std
+    return normalise_images(x)
 
 
 @torch.no_grad()

@@ -149,13 +149,10 @@ def evaluate_pairs(
     grid: Tensor,
     seed: int = 0,
     per_pair: bool = False,
-    shift: float = 0.0,
 ) -> dict:
     """Top-1 accuracy of pairwise argmax over `grid` on random view pairs of `bank`.
 
     per_pair adds each pair's error and ground-truth rotation angle (the baseline), in degrees.
-    shift > 0: features averaged over test-time shifts of each view
-    (`inference.pairwise.encode_images`); 0 scores each view as trained and as `solve` does.
     The network runs on the model's device, in fp32; on a GPU pairs are scored 16 at a time
     (on the CPU one at a time, as always, so CPU numbers stay bit for bit those of before).
     """
@@ -165,12 +162,7 @@ def evaluate_pairs(
     pairs = bank.random_pairs(n_pairs, seed)
     ids = torch.tensor(sorted({v for p in pairs for v in p}))
     where = {int(v): k for k, v in enumerate(ids)}
-    if shift > 0:
-        from relpose_cli.inference.pairwise import encode_images
-
-        x = to_network_input(bank.images[ids], model.image_size).to(device)
-        feats = encode_images(model, x, batch=32, shift=shift)
-    elif bank.trunk is not None:
+    if bank.trunk is not None:
         trunk = bank.trunk[ids.to(bank.trunk.device)].to(device)
         feats = model.features_from_map(model.backbone.tail(trunk.float()))
     else:
