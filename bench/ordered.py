@@ -13,6 +13,8 @@ second neighbours), ``w5-t2`` (plus the turn term, weight 2); ``none`` is the pl
   nice python bench/ordered.py render --split val --sequences 32
   nice python bench/ordered.py solve --split val --priors none w2 w5-t2 --ns 5 10 [--shard 0/2]
   python bench/ordered.py table --split val
+  nice python bench/ordered.py photos ../shared/photos/posed/gold_cape --priors none w3-t3
+  python bench/ordered.py table --split photos_gold_cape
 
 Solves append to CACHE/<split>/results.jsonl (one line per sequence, path, N, sampling, prior),
 so runs resume and shards can run side by side; `table` reads it.
@@ -107,7 +109,7 @@ def draws(n: int, seq: int, kind: str) -> dict[str, np.ndarray]:
 
 
 def solve(split: str, priors: list[str], ns: list[int], kinds: list[str], shard: str,
-          samplings: list[str]) -> None:
+          samplings: list[str], limit: int | None = None) -> None:
     """Solve every (sequence, path, N, sampling, prior) not yet in results.jsonl."""
     import torch
 
@@ -130,7 +132,7 @@ def solve(split: str, priors: list[str], ns: list[int], kinds: list[str], shard:
         for kind in kinds:
             data = np.load(CACHE / split / f"{kind}.npz")
             images, Rgt = data["images"], data["R"]
-            for seq in range(k, len(images), m):
+            for seq in range(k, min(len(images), limit or len(images)), m):
                 for n in ns:
                     for sampling, idx in draws(n, seq, kind).items():
                         if sampling not in samplings:
@@ -157,6 +159,61 @@ def solve(split: str, priors: list[str], ns: list[int], kinds: list[str], shard:
                 print(f"{split}/{kind} seq {seq} done", flush=True)
 
 
+def photos(folder: Path, priors: list[str], ns: list[int], random_draws: int) -> None:
+    """The same solves on a posed photo set whose file names follow the capture (boxes from its
+    masks, ground truth from cameras_gt.json): N evenly spaced photos and `random_draws` sorted
+    random draws per N. Appends to CACHE/photos_<name>/results.jsonl (kind = the set's name)."""
+    import torch
+
+    from relpose_cli.data.folder import load_crops, load_photo_set
+    from relpose_cli.data.images import to_tensor
+    from relpose_cli.eval.metrics import accuracy, relative_rotation_errors
+    from relpose_cli.inference.order_prior import estimate_rotations_ordered
+    from relpose_cli.inference.pipeline import estimate_rotations
+    from relpose_cli.model.weights import load_model
+    from relpose_cli.synthetic.trajectories import sample_indices
+
+    torch.set_num_threads(1)
+    ps = load_photo_set(folder)
+    if ps.gt is None or ps.box_sources[0] != "masks":
+        raise SystemExit(f"{folder}: needs cameras_gt.json and masks/")
+    crops = np.stack([c.image for c in load_crops(ps, IMAGE_SIZE)])
+    Rgt = np.stack([ps.gt[n].R for n in ps.names])
+    model = load_model(None)
+    out = CACHE / f"photos_{folder.name}"
+    out.mkdir(parents=True, exist_ok=True)
+    res_path = out / "results.jsonl"
+    done = set()
+    if res_path.exists():
+        for line in res_path.read_text().splitlines():
+            r = json.loads(line)
+            done.add((r["seq"], r["n"], r["sampling"], r["prior"]))
+    with open(res_path, "a") as log:
+        for n in ns:
+            rng = np.random.default_rng([37, n])
+            sets = [("uniform", sample_indices(len(crops), n, "uniform", rng))]
+            sets += [("random", sample_indices(len(crops), n, "random", rng))
+                     for _ in range(random_draws)]
+            for seq, (sampling, idx) in enumerate(sets):
+                x = to_tensor(list(crops[idx]))
+                for name in priors:
+                    if (seq, n, sampling, name) in done:
+                        continue
+                    prior = prior_of(name)
+                    if prior is None:
+                        R, turn = estimate_rotations(model, x).rotations, 0
+                    else:
+                        res, used = estimate_rotations_ordered(model, x, prior)
+                        R, turn = res.rotations, used.turn
+                    err = relative_rotation_errors(R, Rgt[idx])
+                    log.write(json.dumps({"kind": folder.name, "seq": seq, "n": n,
+                                          "sampling": sampling, "prior": name,
+                                          "acc15": accuracy(err, 15), "acc30": accuracy(err, 30),
+                                          "turn": turn}) + "\n")
+                    log.flush()
+            print(f"{folder.name} N={n} done", flush=True)
+
+
 def _ms(v: list[float]) -> str:
     a = np.asarray(v, dtype=np.float64)
     se = a.std(ddof=1) / math.sqrt(len(a)) if len(a) > 1 else float("nan")
@@ -164,7 +221,8 @@ def _ms(v: list[float]) -> str:
 
 
 def table(split: str, baseline: str = "none") -> None:
-    """Print Acc@15/30 per (path, N, sampling, prior) and the paired Acc@30 gain over none."""
+    """Print Acc@15/30 per (path, N, sampling, prior) and the paired Acc@30 gain over none.
+    split: val, test, or photos_<name>."""
     rows = [json.loads(x) for x in (CACHE / split / "results.jsonl").read_text().splitlines()]
     by = {(r["kind"], r["n"], r["sampling"], r["prior"], r["seq"]): r for r in rows}
     keys = sorted({(r["kind"], r["n"], r["sampling"]) for r in rows})
@@ -210,13 +268,21 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--kinds", nargs="+", default=["arc", "circle", "sweep", "turntable"])
     s.add_argument("--samplings", nargs="+", default=["uniform", "random"])
     s.add_argument("--shard", default="0/1")
+    s.add_argument("--limit", type=int, default=None, help="only the first LIMIT sequences")
+    ph = sub.add_parser("photos")
+    ph.add_argument("folder", type=Path)
+    ph.add_argument("--priors", nargs="+", default=["none", "w5"])
+    ph.add_argument("--ns", nargs="+", type=int, default=[5, 10])
+    ph.add_argument("--random-draws", type=int, default=4)
     t = sub.add_parser("table")
-    t.add_argument("--split", default="val", choices=("val", "test"))
+    t.add_argument("--split", default="val", help="val, test or photos_<name>")
     a = ap.parse_args(argv)
     if a.cmd == "render":
         render(a.split, a.sequences)
     elif a.cmd == "solve":
-        solve(a.split, a.priors, a.ns, a.kinds, a.shard, a.samplings)
+        solve(a.split, a.priors, a.ns, a.kinds, a.shard, a.samplings, a.limit)
+    elif a.cmd == "photos":
+        photos(a.folder, a.priors, a.ns, a.random_draws)
     else:
         table(a.split)
     return 0

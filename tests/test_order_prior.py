@@ -139,8 +139,8 @@ def test_prior_does_not_override_a_strong_disagreement(grid):
 def test_turn_term_resolves_a_mirrored_step(grid):
     """Pair (1, 2) cannot tell +40° from -40° (and leans to the wrong one); pair (0, 2) says
     nothing (so camera 2 is held by one pair only: within a grid cell, errors < 30°, against
-    80° between the answers). The turn term, given the direction by pair (0, 1), picks the consistent step, and
-    `solve_ordered` finds that direction itself."""
+    80° between the answers). The turn term, given the direction by pair (0, 1), picks the
+    consistent step, and `solve_ordered` finds that direction itself."""
     truth = path([0, 40, 80])
     mirrored = path([0, 40, 0])
     E = mixture_table(grid, truth, mirrored, {2}, lead=0.3, flat={(0, 2)})

@@ -1,4 +1,4 @@
-"""A prior for ordered captures: neighbours in the list are near in rotation, the path turns one way.
+"""A prior for ordered captures: list neighbours are near in rotation; the path turns one way.
 
 Frames of a video, or photos numbered as they were taken walking around an object, come in the
 order of the camera's path. `OrderPrior` turns that into a pairwise energy term (the joint solve's
