@@ -8,7 +8,9 @@ geometry) with and without the prior, and prints Acc@15 / Acc@30 by path, N and 
 standard error over sequences, and the paired difference of Acc@30 (prior - none) ± s.e.
 
 Priors are named like ``w5`` (near term, weight 5 for list neighbours), ``w5,2`` (and 2 for
-second neighbours), ``w5-t2`` (plus the turn term, weight 2); ``none`` is the plain solve.
+second neighbours), ``w5-t2`` (plus the pairwise turn term, weight 2, solved for both
+directions), ``w5-c2`` (plus the triple form of the turn term, `TurnConsistency`, weight 2),
+``-s20`` (the turn terms' softness, degrees); ``none`` is the plain solve.
 
   nice python bench/ordered.py render --split val --sequences 32
   nice python bench/ordered.py solve --split val --priors none w2 w5-t2 --ns 5 10 [--shard 0/2]
@@ -39,18 +41,19 @@ IMAGE_SIZE = 160
 
 
 def prior_of(name: str):
-    """The OrderPrior a name stands for (see the module docstring), None for ``none``."""
-    from relpose_cli.inference.order_prior import OrderPrior
+    """(OrderPrior, TurnConsistency or None) of a name (module docstring); None for ``none``."""
+    from relpose_cli.inference.order_prior import OrderPrior, TurnConsistency
 
     if name == "none":
         return None
-    m = re.fullmatch(r"w([\d.,]+)(?:-t([\d.]+))?(?:-s([\d.]+))?", name)
+    m = re.fullmatch(r"w([\d.,]+)(?:-t([\d.]+))?(?:-c([\d.]+))?(?:-s([\d.]+))?", name)
     if not m:
-        raise SystemExit(f"bad prior name {name!r} (e.g. w5, w5,2, w5-t2, w5-t2-s20)")
+        raise SystemExit(f"bad prior name {name!r} (e.g. w5, w5,2, w5-t2, w5-c2, w5-t2-s20)")
     weights = tuple(float(w) for w in m.group(1).split(","))
     turn = float(m.group(2) or 0.0)
-    scale = float(m.group(3) or 10.0)
-    return OrderPrior(weights, turn, 1, scale)
+    scale = float(m.group(4) or 10.0)
+    triple = TurnConsistency(float(m.group(3)), scale) if m.group(3) else None
+    return OrderPrior(weights, turn, 1, scale), triple
 
 
 def objects(split: str, count: int) -> list:
@@ -147,7 +150,7 @@ def solve(split: str, priors: list[str], ns: list[int], kinds: list[str], shard:
                                 R = estimate_rotations(model, x).rotations
                                 turn = 0
                             else:
-                                res, used = estimate_rotations_ordered(model, x, prior)
+                                res, used = estimate_rotations_ordered(model, x, *prior)
                                 R, turn = res.rotations, used.turn
                             err = relative_rotation_errors(R, Rgt[seq][idx])
                             row = {"kind": kind, "seq": seq, "n": n, "sampling": sampling,
@@ -203,7 +206,7 @@ def photos(folder: Path, priors: list[str], ns: list[int], random_draws: int) ->
                     if prior is None:
                         R, turn = estimate_rotations(model, x).rotations, 0
                     else:
-                        res, used = estimate_rotations_ordered(model, x, prior)
+                        res, used = estimate_rotations_ordered(model, x, *prior)
                         R, turn = res.rotations, used.turn
                     err = relative_rotation_errors(R, Rgt[idx])
                     log.write(json.dumps({"kind": folder.name, "seq": seq, "n": n,

@@ -160,3 +160,44 @@ def test_turn_term_resolves_a_mirrored_step(grid):
     assert max_error(res.rotations, truth) < 30
     other = WithPairTerm(scorer, used.with_turn(-used.turn))
     assert score(WithPairTerm(scorer, used), res.rotations) > score(other, solve(other))
+
+
+def test_turn_consistency_costs_only_reversals_and_its_conditional_matches_total():
+    from relpose_cli.inference.order_prior import TurnConsistency
+
+    term = TurnConsistency(2.0)
+    steady = path([0, 40, 80, 120])
+    assert term.total(steady) == pytest.approx(term.total(path([0, -40, -80, -120])), abs=1e-9)
+    assert term.total(steady) > -0.01  # no reversal: (almost) free either way round
+    assert term.total(path([0, 40, 0, 40])) < -3.9  # two reversals, 2 each
+    # conditional(R, k, C) is total() with R_k = C, up to terms without camera k
+    R = random_rotations(5, torch.Generator().manual_seed(3), torch.float64)
+    C = random_rotations(7, torch.Generator().manual_seed(4), torch.float64)
+    for k in range(5):
+        cond = term.conditional(R, k, C)
+        totals = []
+        for c in C:
+            Rk = R.clone()
+            Rk[k] = c
+            totals.append(term.total(Rk))
+        totals = torch.tensor(totals, dtype=torch.float64)
+        assert torch.allclose(cond - cond[0], totals - totals[0], atol=1e-9)
+
+
+def test_turn_consistency_in_coordinate_ascent_resolves_a_mirrored_step(grid):
+    """The mirrored step of the test above, resolved by the triple form without a guessed
+    direction; with no triple term, coordinate ascent is unchanged bit for bit."""
+    from relpose_cli.inference.order_prior import TurnConsistency
+
+    truth = path([0, 40, 80])
+    mirrored = path([0, 40, 0])
+    scorer = GridTableScorer(grid, mixture_table(grid, truth, mirrored, {2}, lead=0.3,
+                                                 flat={(0, 2)}))
+    init = mst(scorer).rotations
+    plain = coordinate_ascent(scorer, init, torch.Generator().manual_seed(0))
+    again = coordinate_ascent(scorer, init, torch.Generator().manual_seed(0), triple=None)
+    assert torch.equal(plain.rotations, again.rotations) and plain.history == again.history
+    assert max_error(plain.rotations, mirrored) < 30
+    ordered = coordinate_ascent(scorer, init, torch.Generator().manual_seed(0),
+                                triple=TurnConsistency(2.0))
+    assert max_error(ordered.rotations, truth) < 30

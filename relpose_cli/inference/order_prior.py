@@ -13,8 +13,16 @@ for the pairs whose list positions differ by d = 1..len(weights):
   step against the direction of travel s costs up to w_t. s (left or right round the object)
   is unknown, so `solve_ordered` solves with both and keeps the higher joint score.
 
-Both terms are bounded by their weights per ordered pair. Form and weights were measured on
-validation renders of ordered paths (bench/ordered.py).
+Both terms are bounded by their weights per ordered pair.
+
+`TurnConsistency` is the turn term's other form, on list triples (i, i+1, i+2) instead of a
+guessed direction: -w · σ(-u₁u₂ / sin²(scale)), u₁, u₂ the signed turns of the two steps, so
+only a reversal between consecutive steps costs (up to w), whichever way the path goes. It needs
+no second solve, but pairwise tables cannot hold it: it joins coordinate ascent's scores
+(`coordinate_ascent(..., triple=)`), not the MST. A path shot back and forth pays it only where
+it turns back, where the pairwise turn term pays on every step against its guessed direction.
+
+Forms and weights were measured on validation renders of ordered paths (bench/ordered.py).
 """
 
 from __future__ import annotations
@@ -80,6 +88,48 @@ class OrderPrior:
                 "turn": self.turn, "turn_scale_deg": self.turn_scale_deg}
 
 
+def signed_turn(R: Tensor) -> Tensor:
+    """sin θ · (axis · up) of rotations R (..., 3, 3), up = the camera's -y: the turn about the
+    upright camera's vertical axis, signed."""
+    return (R[..., 2, 0] - R[..., 0, 2]) / 2.0
+
+
+@dataclass(frozen=True)
+class TurnConsistency:
+    """The triple form of the turn term (module docstring): consecutive steps of the list turn
+    the same way. A `coordinate_ascent` triple term; weight 0 is no term."""
+
+    weight: float = 2.0
+    scale_deg: float = 10.0
+
+    def _energy(self, a: Tensor, b: Tensor, c: Tensor) -> Tensor:
+        """Energies of triples with cameras a, b, c (..., 3, 3) broadcast together."""
+        u1 = signed_turn(b @ a.transpose(-1, -2))
+        u2 = signed_turn(c @ b.transpose(-1, -2))
+        s2 = math.sin(math.radians(self.scale_deg)) ** 2
+        return -self.weight * torch.sigmoid(-u1 * u2 / s2)
+
+    def total(self, R: Tensor) -> float:
+        """The term's sum over the list's triples of cameras R (N, 3, 3)."""
+        R = R.double()
+        if self.weight == 0 or R.shape[0] < 3:
+            return 0.0
+        return float(self._energy(R[:-2], R[1:-1], R[2:]).sum())
+
+    def conditional(self, R: Tensor, k: int, candidates: Tensor) -> Tensor:
+        """(Q,) float64: the triples containing camera k, with R_k = each candidate (Q, 3, 3)."""
+        R = R.double()
+        C = candidates.double()
+        n = R.shape[0]
+        out = torch.zeros(C.shape[0], dtype=torch.float64)
+        if self.weight == 0:
+            return out
+        for i in range(max(0, k - 2), min(k, n - 3) + 1):
+            cams = [C if m == k else R[m][None] for m in (i, i + 1, i + 2)]
+            out += self._energy(*cams)
+        return out
+
+
 def solve_ordered(
     prior: OrderPrior,
     build: Callable[[OrderPrior], object],
@@ -106,16 +156,18 @@ def solve_ordered(
 
 
 def estimate_rotations_ordered(model, images: Tensor, prior: OrderPrior,
-                               method: str = "coordinate-ascent", seed: int = 0,
+                               triple: TurnConsistency | None = None, seed: int = 0,
                                features: Tensor | None = None):
     """Learned-only rotations of images (N, 3, S, S) in capture order, with the order prior.
 
-    The same pipeline as `pipeline.estimate_rotations` (fast table, MST, coordinate ascent) with
-    the prior as its pairwise term. features: the images' `encode_images`, when already known.
-    Returns a SolveResult whose settings carry `order_prior`.
+    The pipeline of `pipeline.estimate_rotations` (fast table, MST, fast coordinate ascent)
+    with `prior` as its pairwise term and `triple` (a `TurnConsistency`, optional) in coordinate
+    ascent. features: the images' `encode_images`, when already known. Returns (SolveResult
+    whose settings carry `order_prior`, the prior solved with: its turn is the one kept).
     """
     from relpose_cli.inference.pairwise import ModelScorer, compute_table, encode_images
-    from relpose_cli.inference.pipeline import FAST_TABLE, solve_on
+    from relpose_cli.inference.pipeline import FAST_TABLE, SolveResult
+    from relpose_cli.inference.solvers import coordinate_ascent, mst
     from relpose_cli.inference.solvers.base import joint_score
 
     if images.ndim != 4 or images.shape[0] < 2:
@@ -128,10 +180,19 @@ def estimate_rotations_ordered(model, images: Tensor, prior: OrderPrior,
             table = compute_table(model, feats, votes=p, **FAST_TABLE)
         return ModelScorer(model, feats, table, p)
 
+    def solve(scorer: ModelScorer):
+        gen = torch.Generator().manual_seed(seed)
+        return coordinate_ascent(scorer, mst(scorer).rotations, gen, triple=triple)
+
     def score(scorer, R: Tensor) -> float:
         with torch.no_grad():
-            return float(joint_score(scorer, R))
+            extra = 0.0 if triple is None else triple.total(R)
+            return float(joint_score(scorer, R)) + extra
 
-    res, used = solve_ordered(prior, build, lambda sc: solve_on(sc, method, seed), score)
-    res.settings["order_prior"] = used.describe()
-    return res, used
+    res, used = solve_ordered(prior, build, solve, score)
+    settings = {"method": "coordinate-ascent", "faithful": False, "seed": seed,
+                "geometry": "off", "order_prior": used.describe()}
+    if triple is not None:
+        settings["order_prior"]["turn_consistency"] = {"weight": triple.weight,
+                                                       "scale_deg": triple.scale_deg}
+    return SolveResult(res.rotations, res.confidence, res.history, None, settings), used
