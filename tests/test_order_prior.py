@@ -201,3 +201,27 @@ def test_turn_consistency_in_coordinate_ascent_resolves_a_mirrored_step(grid):
     ordered = coordinate_ascent(scorer, init, torch.Generator().manual_seed(0),
                                 triple=TurnConsistency(2.0))
     assert max_error(ordered.rotations, truth) < 30
+
+
+def test_paths_come_in_order_and_draws_are_sorted():
+    import numpy as np
+
+    from relpose_cli.inference.order_prior import signed_turn
+    from relpose_cli.synthetic.trajectories import TRAJECTORIES, path_rotations, sample_indices
+
+    for kind in TRAJECTORIES:
+        R = torch.as_tensor(path_rotations(kind, 20, np.random.default_rng(5)))
+        steps = R[1:] @ R[:-1].transpose(-1, -2)
+        turns = signed_turn(steps)
+        if kind == "sweep":  # out, back, out: the turn changes sign twice
+            assert int((torch.sign(turns[1:]) != torch.sign(turns[:-1])).sum()) == 2
+        else:  # one way round, every step
+            assert (torch.sign(turns) == torch.sign(turns[0])).all()
+        if kind == "turntable":
+            assert torch.allclose(turns, turns[0].expand_as(turns), atol=1e-9)
+    rng = np.random.default_rng(0)
+    assert sample_indices(20, 5, "uniform", rng).tolist() == [0, 5, 10, 14, 19]
+    draw = sample_indices(20, 10, "random", rng)
+    assert len(set(draw.tolist())) == 10 and (np.diff(draw) > 0).all()
+    with pytest.raises(RelposeError):
+        sample_indices(20, 21, "random", rng)
