@@ -233,7 +233,7 @@ def table(split: str, baseline: str = "none") -> None:
     print(f"split {split}: learned-only coordinate ascent, mean ± s.e. over sequences")
     print("| path | N | sampling | prior | seqs | Acc@15 | Acc@30 | ΔAcc@30 (paired) |")
     print("|---|---|---|---|---|---|---|---|")
-    pooled = defaultdict(list)
+    pooled: dict = defaultdict(lambda: defaultdict(list))
     for kind, n, sampling in keys:
         for p in priors:
             seqs = sorted(s for (kk, nn, ss, pp, s) in by if (kk, nn, ss, pp) == (kind, n,
@@ -250,12 +250,16 @@ def table(split: str, baseline: str = "none") -> None:
                   f"| {d} |")
             if p != baseline:
                 group = "sweep" if kind == "sweep" else "ordered (arc, circle, turntable)"
-                pooled[(group, n, p)] += diff
-    print("\npooled paired ΔAcc@30 (both samplings; sequences as units within each cell)")
-    print("| paths | N | prior | cells | ΔAcc@30 |")
-    print("|---|---|---|---|---|")
-    for (group, n, p), diff in sorted(pooled.items()):
-        print(f"| {group} | {n} | {p} | {len(diff)} | {_ms(diff)} |")
+                for s, dv in zip(both, diff, strict=True):
+                    pooled[(group, n, p)][s].append(dv)
+    print("\npooled paired ΔAcc@30: each object's mean over its paths and samplings, then mean ±"
+          " s.e. over objects (sequence i of every path is the same object)")
+    print("| paths | N | prior | objects | cells | ΔAcc@30 |")
+    print("|---|---|---|---|---|---|")
+    for (group, n, p), per in sorted(pooled.items()):
+        cells = sum(len(v) for v in per.values())
+        print(f"| {group} | {n} | {p} | {len(per)} | {cells} "
+              f"| {_ms([float(np.mean(v)) for v in per.values()])} |")
 
 
 def main(argv: list[str] | None = None) -> int:
