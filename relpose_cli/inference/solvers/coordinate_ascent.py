@@ -10,19 +10,12 @@ pairs point to (R_k = M R_i for the top grid modes M of pair (i, k), and likewis
 plus optional uniform samples, then refines the winner coarse-to-fine with small random
 perturbations; it sweeps over all cameras until a sweep stops improving (at most `iterations`
 sweeps). Both re-gauge at the end so camera 0 is the identity.
-
-`triple` (off by default) adds an energy on camera triples that no pairwise table can hold (the
-order prior's turning consistency, relpose_cli.inference.order_prior): an object with
-`conditional(R, k, candidates (Q, 3, 3)) -> (Q,)` (its terms that involve camera k, R_k replaced
-by each candidate) and `total(R) -> float`. It joins every conditional and joint score here; the
-MST and the mode proposals do not see it. Without it, nothing changes.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Protocol
 
 import torch
 from torch import Tensor
@@ -49,19 +42,6 @@ FAST_SWEEPS = 10
 # tolerance of 0.05 instead of 0.001 cut the solver's time by 45% at equal accuracy.
 SWEEP_TOL = 0.05
 LOCAL_SCALES_DEG = (6.0, 2.0, 0.7)
-
-
-class TripleTerm(Protocol):
-    """An energy on camera triples (see the module docstring)."""
-
-    def conditional(self, R: Tensor, k: int, candidates: Tensor) -> Tensor: ...
-
-    def total(self, R: Tensor) -> float: ...
-
-
-def _joint(scorer: Scorer, R: Tensor, triple: TripleTerm | None) -> float:
-    score = float(joint_score(scorer, R))
-    return score if triple is None else score + float(triple.total(R))
 
 
 def mode_rotations(scorer: Scorer, num_modes: int) -> Tensor | None:
@@ -93,26 +73,20 @@ def update_camera(
     generator: torch.Generator | None,
     local_scales_deg: Sequence[float] = LOCAL_SCALES_DEG,
     local_samples: int = 32,
-    triple: TripleTerm | None = None,
 ) -> tuple[Tensor, float, float]:
     """Best rotation of camera k among R[k] and `candidates`, refined locally.
 
     Returns (new R_k (3, 3), conditional score of the old R_k, conditional score of the new one).
     """
-
-    def cond(C: Tensor) -> Tensor:
-        out = conditional_scores(scorer, R, k, C, partners)
-        return out if triple is None else out + triple.conditional(R, k, C).double()
-
     cands = torch.cat([R[k][None], candidates.to(R.dtype)], 0)
-    scores = cond(cands)
+    scores = conditional_scores(scorer, R, k, cands, partners)
     old = float(scores[0])
     best_i = int(scores.argmax())
     best, best_score = cands[best_i], float(scores[best_i])
     for scale in local_scales_deg:
         moves = perturb(best, math.radians(scale), local_samples, generator)
         local = torch.cat([best[None], moves])
-        s = cond(local)
+        s = conditional_scores(scorer, R, k, local, partners)
         i = int(s.argmax())
         if i > 0 and float(s[i]) > best_score:
             best, best_score = local[i], float(s[i])
@@ -135,7 +109,6 @@ def coordinate_ascent(
     tol: float = SWEEP_TOL,
     keep: int = 8,
     progress: ProgressFn | None = None,
-    triple: TripleTerm | None = None,
 ) -> SolverResult:
     """Coordinate ascent from `init` (N, 3, 3) (default: the MST solution).
 
@@ -151,7 +124,7 @@ def coordinate_ascent(
         init = mst(scorer).rotations
     R = init.double().clone()
     movable = list(range(n)) if free is None else sorted(set(free))
-    score = _joint(scorer, R, triple)
+    score = float(joint_score(scorer, R))
     history = [score]
     steps = 0
     if faithful:
@@ -161,8 +134,7 @@ def coordinate_ascent(
             k = movable[int(torch.randint(len(movable), (1,), generator=generator))]
             cands = uniform_samples(q, generator, dtype=torch.float64)
             others = [i for i in range(n) if i != k]
-            R[k], old, new = update_camera(scorer, R, k, others, cands, generator, (), 0,
-                                           triple)
+            R[k], old, new = update_camera(scorer, R, k, others, cands, generator, (), 0)
             score += new - old
             history.append(score)
             steps += 1
@@ -177,9 +149,9 @@ def coordinate_ascent(
             # Stage 1: settle the discrete choice of modes on the cheap table scorer.
             staged = coordinate_ascent(
                 coarse, R, generator, iterations=sweeps, samples=q, num_modes=num_modes,
-                local_scales_deg=(), free=free, tol=tol, triple=triple,
+                local_scales_deg=(), free=free, tol=tol,
             ).rotations
-            staged_score = _joint(scorer, staged, triple)
+            staged_score = float(joint_score(scorer, staged))
             if staged_score > score:  # keep the guarantee under the exact scorer
                 R, score = staged, staged_score
                 history.append(score)
@@ -194,12 +166,9 @@ def coordinate_ascent(
                     cands = torch.cat([cands, uniform_samples(q, generator, dtype=torch.float64)])
                 if coarse is not None and coarse is not scorer and len(cands) > keep:
                     pre = conditional_scores(coarse, R, k, cands, others)
-                    if triple is not None:
-                        pre = pre + triple.conditional(R, k, cands).double()
                     cands = cands[pre.topk(keep).indices]
                 R[k], old, new = update_camera(
-                    scorer, R, k, others, cands, generator, local_scales_deg, local_samples,
-                    triple,
+                    scorer, R, k, others, cands, generator, local_scales_deg, local_samples
                 )
                 score += new - old
                 history.append(score)
