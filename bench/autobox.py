@@ -31,16 +31,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from typer.testing import CliRunner
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import link_set, machine_load  # noqa: E402
+from common import link_set, machine_load, solve_and_score  # noqa: E402
 
-from relpose_cli.cli.app import app  # noqa: E402
 from relpose_cli.data import autobox  # noqa: E402
 from relpose_cli.data.folder import load_photo_set  # noqa: E402
 from relpose_cli.data.sampling import draws  # noqa: E402
-from relpose_cli.inference.pipeline import pairwise_accuracy  # noqa: E402
 
 PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "photos"
 DEFAULT_SETS = (
@@ -181,22 +178,6 @@ def _jittered(box, size: tuple[int, int], rng: np.random.Generator) -> list[floa
             min(size[1], cy + h / 2)]
 
 
-def _solve(folder: Path, mode: str, gt: dict, geometry: str = "auto") -> dict[float, float]:
-    """Run `relpose solve` on folder and score its cams.json against the ground truth."""
-    out = folder / "cams.json"
-    args = ["solve", str(folder), "--out", str(out), "-q", "--geometry", geometry]
-    if mode in ("auto", "whole"):
-        args += ["--box", mode]
-    res = CliRunner().invoke(app, args)
-    if res.exit_code != 0:
-        raise SystemExit(f"solve failed on {folder} ({mode}): {res.output}")
-    doc = json.loads(out.read_text())
-    names = [im["name"] for im in doc["images"]]
-    R = np.array([im["R_cam_from_world"] for im in doc["images"]])
-    R_gt = np.stack([gt[n].R for n in names])
-    return pairwise_accuracy(R, R_gt)
-
-
 def solve_study(args: argparse.Namespace) -> None:
     """Solve accuracy with mask, automatic and whole-image boxes (and moved mask boxes)."""
     src = load_photo_set(args.solve, masks=args.solve / "masks")
@@ -220,7 +201,10 @@ def solve_study(args: argparse.Namespace) -> None:
                                  for i in idx}
                         (folder / "bboxes.json").write_text(json.dumps(boxes))
                     t0 = time.perf_counter()
-                    accs[mode] = _solve(folder, mode, gt, args.geometry)
+                    accs[mode] = solve_and_score(
+                        folder, gt, ["--geometry", args.geometry]
+                        + (["--box", mode] if mode in ("auto", "whole") else []),
+                        f"{folder} ({mode})")
                     accs[mode]["s"] = time.perf_counter() - t0
             rows.append((n, accs))
             print(f"| {n} | {label} | " + " | ".join(

@@ -23,6 +23,24 @@ def machine_load() -> str:
     return f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
 
 
+def solve_and_score(folder: Path, gt: dict, options: list[str], label: str
+                    ) -> dict[float, float]:
+    """`relpose solve folder -q` with `options` (in-process), its cams.json scored against the
+    ground truth `gt` (name -> camera): {15.0: Acc@15, 30.0: Acc@30} over all ordered pairs."""
+    from typer.testing import CliRunner
+
+    from relpose_cli.cli.app import app
+    from relpose_cli.inference.pipeline import pairwise_accuracy
+
+    out = folder / "cams.json"
+    res = CliRunner().invoke(app, ["solve", str(folder), "--out", str(out), "-q", *options])
+    if res.exit_code != 0:
+        raise SystemExit(f"solve failed on {label}: {res.output}")
+    images = json.loads(out.read_text())["images"]
+    R = np.array([im["R_cam_from_world"] for im in images])
+    return pairwise_accuracy(R, np.stack([gt[im["name"]].R for im in images]))
+
+
 def link_set(src, indices: np.ndarray, dst: Path, with_masks: bool) -> None:
     """dst/images/<chosen photos> (+ dst/masks/<their masks>) and cameras_gt.json, as symlinks."""
     (dst / "images").mkdir(parents=True)

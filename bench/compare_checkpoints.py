@@ -20,7 +20,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -33,6 +32,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import link_set, solve_and_score  # noqa: E402
 from model_card import by_baseline  # noqa: E402
 
 from relpose_cli.geometry.so3_grid import healpix_grid  # noqa: E402
@@ -108,12 +108,9 @@ def score_caches(names: list[str], caches: dict[str, str], pairs: int, seed: int
 
 def score_photos(names: list[str], folder: Path, ns: list[int], n_draws: int, seed: int) -> dict:
     """{checkpoint: {N: [(draw, acc15, acc30)]}} of the learned-only solve, printing a table."""
-    from typer.testing import CliRunner
 
-    from relpose_cli.cli.app import app
     from relpose_cli.data.folder import load_photo_set
     from relpose_cli.data.sampling import draws
-    from relpose_cli.inference.pipeline import pairwise_accuracy
 
     src = load_photo_set(folder)
     with_masks = (folder / "masks").is_dir()
@@ -130,25 +127,10 @@ def score_photos(names: list[str], folder: Path, ns: list[int], n_draws: int, se
             for label, idx in draws(len(src), n, n_draws, seed):
                 with tempfile.TemporaryDirectory(prefix="relpose-compare-") as tmp:
                     cell = Path(tmp) / "set"
-                    (cell / "images").mkdir(parents=True)
-                    for k in idx:
-                        p = src.paths[int(k)]
-                        (cell / "images" / p.name).symlink_to(p.resolve())
-                        if with_masks:
-                            (cell / "masks").mkdir(exist_ok=True)
-                            m = folder / "masks" / f"{p.stem}.png"
-                            (cell / "masks" / m.name).symlink_to(m.resolve())
-                    cams = cell / "cams.json"
-                    args = ["solve", str(cell), "--out", str(cams), "-q", "--geometry", "off"]
-                    if w != "bundled":
-                        args += ["--weights", w]
-                    res = CliRunner().invoke(app, args)
-                    if res.exit_code != 0:
-                        raise SystemExit(f"solve failed on {label} N={n} ({w}): {res.output}")
-                    doc = json.loads(cams.read_text())
-                names_solved = [im["name"] for im in doc["images"]]
-                R = np.array([im["R_cam_from_world"] for im in doc["images"]])
-                acc = pairwise_accuracy(R, np.stack([src.gt[k].R for k in names_solved]))
+                    link_set(src, idx, cell, with_masks)
+                    acc = solve_and_score(
+                        cell, src.gt, ["--geometry", "off"]
+                        + ([] if w == "bundled" else ["--weights", w]), f"{label} N={n} ({w})")
                 cells.append((label, 100 * acc[15.0], 100 * acc[30.0]))
             out[w][n] = cells
             mean15, mean30 = np.mean([c[1] for c in cells]), np.mean([c[2] for c in cells])
