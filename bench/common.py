@@ -23,6 +23,24 @@ def machine_load() -> str:
     return f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
 
 
+def by_baseline(errors: list[float], baselines: list[float]) -> dict:
+    """Accuracy of the same pairs grouped by their true relative rotation angle (degrees)."""
+    import torch
+
+    from relpose_cli.eval.metrics import accuracy, baseline_bands
+
+    e, b = torch.tensor(errors), torch.tensor(baselines)
+    rows = {}
+    for label, sel in baseline_bands(b):
+        if sel.any():
+            rows[f"baseline {label} ({int(sel.sum())} pairs)"] = {
+                "acc15": accuracy(e[sel].numpy(), 15.0),
+                "acc30": accuracy(e[sel].numpy(), 30.0),
+                "median_err": float(e[sel].median()),
+            }
+    return rows
+
+
 def solve_and_score(folder: Path, gt: dict, options: list[str], label: str
                     ) -> dict[float, float]:
     """`relpose solve folder -q` with `options` (in-process), its cams.json scored against the

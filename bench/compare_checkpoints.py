@@ -32,8 +32,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import link_set, solve_and_score  # noqa: E402
-from model_card import by_baseline  # noqa: E402
+from common import by_baseline, link_set, solve_and_score  # noqa: E402
 
 from relpose_cli.geometry.so3_grid import healpix_grid  # noqa: E402
 from relpose_cli.model.weights import load_model  # noqa: E402

@@ -14,17 +14,20 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import torch
 
-from relpose_cli.eval.metrics import accuracy, baseline_bands
-from relpose_cli.geometry.rotations import geodesic_distance
-from relpose_cli.geometry.so3_grid import healpix_grid
-from relpose_cli.inference.distribution import count_separated_modes, pair_distribution
-from relpose_cli.model.weights import load_model
-from relpose_cli.train.data import SequenceBank, cache_trunk, load_render_cache
-from relpose_cli.train.trainer import evaluate_pairs
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import by_baseline  # noqa: E402
+
+from relpose_cli.geometry.rotations import geodesic_distance  # noqa: E402
+from relpose_cli.geometry.so3_grid import healpix_grid  # noqa: E402
+from relpose_cli.inference.distribution import count_separated_modes, pair_distribution  # noqa: E402
+from relpose_cli.model.weights import load_model  # noqa: E402
+from relpose_cli.train.data import SequenceBank, cache_trunk, load_render_cache  # noqa: E402
+from relpose_cli.train.trainer import evaluate_pairs  # noqa: E402
 
 
 def band_sequences(bank: SequenceBank) -> list[int]:
@@ -37,20 +40,6 @@ def band_sequences(bank: SequenceBank) -> list[int]:
         if bool(((elevation > -12) & (elevation < 52)).all()):
             out.append(s)
     return out
-
-
-def by_baseline(errors: list[float], baselines: list[float]) -> dict:
-    """Accuracy of the same pairs grouped by their true relative rotation angle."""
-    e, b = torch.tensor(errors), torch.tensor(baselines)
-    rows = {}
-    for label, sel in baseline_bands(b):
-        if sel.any():
-            rows[f"baseline {label} ({int(sel.sum())} pairs)"] = {
-                "acc15": accuracy(e[sel].numpy(), 15.0),
-                "acc30": accuracy(e[sel].numpy(), 30.0),
-                "median_err": float(e[sel].median()),
-            }
-    return rows
 
 
 def prior_rotation(train: SequenceBank, grid: torch.Tensor, n: int = 20000) -> torch.Tensor:

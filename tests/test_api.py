@@ -71,10 +71,20 @@ def test_the_commands_call_the_api(tmp_path, monkeypatch):
 
     monkeypatch.setattr(api, "solve", spy("solve"))
     monkeypatch.setattr(api, "pairwise", spy("pairwise"))
+    monkeypatch.setattr(api, "export", spy("export"))
     runner = CliRunner()
     res = runner.invoke(app, ["solve", str(SAMPLE), "--out", str(tmp_path / "c.json")])
     assert res.exit_code == 2 and "solve reached" in res.output
     images = sorted((SAMPLE / "images").glob("*.jpg"))
     res = runner.invoke(app, ["pairwise", str(images[0]), str(images[1])])
     assert res.exit_code == 2 and "pairwise reached" in res.output
-    assert calls == ["solve", "pairwise"]
+    cams = tmp_path / "cams.json"
+    from relpose_cli.export.json_io import write_cameras
+    from relpose_cli.geometry.cameras import Cameras
+
+    write_cameras(Cameras.object_facing(["a.jpg", "b.jpg"], np.eye(3)[None].repeat(2, 0),
+                                        [64, 64], [48, 48]), cams)
+    res = runner.invoke(app, ["export", str(cams), "--to", "ply", "--out",
+                              str(tmp_path / "c.ply")])
+    assert res.exit_code == 2 and "export reached" in res.output
+    assert calls == ["solve", "pairwise", "export"]

@@ -233,3 +233,67 @@ def test_large_jpegs_are_cropped_from_a_draft_decode(tmp_path, monkeypatch):
     for a, b in zip(reduced, full, strict=True):
         assert a.box == b.box and (a.width, a.height) == (b.width, b.height) == (1280, 960)
         assert np.abs(a.image.astype(int) - b.image).mean() < 4
+
+
+def _solve(folder: Path, out: Path) -> dict:
+    """`relpose solve folder` learned-only (the copies' geometry is tested apart) -> cams.json."""
+    from typer.testing import CliRunner
+
+    from relpose_cli.cli.app import app
+
+    res = CliRunner().invoke(app, ["solve", str(folder), "--out", str(out), "-q",
+                                   "--geometry", "off"])
+    assert res.exit_code == 0, res.output
+    return json.loads(out.read_text())
+
+
+def _angles(a: dict, b: dict) -> np.ndarray:
+    """Degrees between the two solves' rotations of each image (same order)."""
+    Ra = np.array([im["R_cam_from_world"] for im in a["images"]])
+    Rb = np.array([im["R_cam_from_world"] for im in b["images"]])
+    cos = (np.einsum("nij,nij->n", Ra, Rb) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def test_lossless_copies_solve_to_the_same_cameras(tmp_path):
+    folders = _lossless_copies(tmp_path)
+    ref = _solve(folders["png"], tmp_path / "png.json")
+    for kind, folder in folders.items():
+        doc = _solve(folder, tmp_path / f"{kind}.json")
+        assert [Path(im["name"]).stem for im in doc["images"]] == [
+            Path(im["name"]).stem for im in ref["images"]], kind
+        assert _angles(doc, ref).max() < 1.0, kind
+
+
+@pytest.mark.parametrize("kind", ["heic", "cmyk"])
+def test_lossy_copies_solve_every_photo(tmp_path, kind):
+    if kind == "heic" and not heif_available():
+        pytest.skip("pillow-heif is not installed")
+    names = sorted((SAMPLE / "images").iterdir())[:4]
+    folder = tmp_path / "set"
+    folder.mkdir()
+    for p in names:
+        im = Image.open(p).convert("RGB")
+        if kind == "heic":
+            im.save(folder / f"{p.stem}.heic", quality=90)
+        else:
+            im.convert("CMYK").save(folder / f"{p.stem}.jpg", quality=95)
+    doc = _solve(folder, tmp_path / "cams.json")
+    assert len(doc["images"]) == 4
+    assert all(np.isfinite(im["R_cam_from_world"]).all() for im in doc["images"])
+
+
+@needs_heif
+def test_a_heic_set_solves_with_its_exif_focal_and_displayed_orientation(tmp_path):
+    folder = tmp_path / "set"
+    folder.mkdir()
+    for p in sorted((SAMPLE / "images").iterdir())[:3]:
+        stored = np.rot90(np.asarray(Image.open(p).convert("RGB")), 1)  # the phone's sideways
+        Image.fromarray(stored).save(folder / f"{p.stem}.heic", quality=90,
+                                     exif=_exif(6, 26, "Apple iPhone 15"))
+    doc = _solve(folder, tmp_path / "cams.json")
+    assert doc["solver"]["focal_source"] == "exif"
+    assert {(im["width"], im["height"]) for im in doc["images"]} == {(320, 240)}  # as displayed
+    expected = 26 * math.hypot(320, 240) / math.hypot(36, 24)
+    assert doc["images"][0]["focal"] == pytest.approx(expected)
+

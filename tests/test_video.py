@@ -151,5 +151,13 @@ def test_solve_a_video(clip, tmp_path):
     assert [im["name"] for im in doc["images"]] == frames
     assert doc["format"] == "relpose.cameras/2"
     assert {im["translation"] for im in doc["images"]} == {"object-facing"}
+    # the same frames given as a folder, with the same options, give the same cameras
+    again = tmp_path / "folder.json"
+    res = CliRunner().invoke(app, ["solve", str(tmp_path / "out" / "clip_frames"), "--out",
+                                   str(again), "-q", "--geometry", "off"])
+    assert res.exit_code == 0, res.output
+    folder_doc = json.loads(again.read_text())
+    assert [im["R_cam_from_world"] for im in folder_doc["images"]] == [
+        im["R_cam_from_world"] for im in doc["images"]]
     res = CliRunner().invoke(app, ["solve", str(path), "--out", str(out), "-q"])
     assert res.exit_code == 2 and "--frames" in res.output
