@@ -113,17 +113,12 @@ def still_turntable(tmp_path_factory) -> tuple[list[Path], list[np.ndarray], lis
     return paths, masks, Rs
 
 
-@pytest.mark.parametrize(("extractor", "tolerance"), [("colmap", 2.0), ("opencv", 3.0)])
-def test_reconstruction_of_rendered_views_matches_the_truth(turntable, extractor, tolerance,
-                                                             monkeypatch):
-    from relpose_cli.inference import colmap_engine
-
-    monkeypatch.setattr(colmap_engine, "EXTRACTOR", extractor)
+def test_reconstruction_of_rendered_views_matches_the_truth(turntable):
     paths, truth = turntable
     rec = reconstruct(paths, [(384, 384)] * len(paths))
     assert len(rec.rotations) >= 5
     errors = _relative_errors(rec.rotations, truth)
-    assert max(errors) < tolerance
+    assert max(errors) < 2.0
     assert rec.verified_edges >= 1
     assert rec.focal == pytest.approx(420, rel=0.1)  # one shared camera, focal refined
 
@@ -256,25 +251,6 @@ def test_support_keeps_cameras_the_geometry_pins_down():
     assert supported({}, edges) == []
 
 
-def test_opencv_sift_is_stored_as_colmap_stores_its_own(tmp_path):
-    """A bright disc centred on pixel (200, 120) of a 401 x 241 photo, read at half size: its
-    keypoint lands on the disc's centre in COLMAP's convention (pixel centres at +0.5) and in
-    the photo's own pixels; descriptors are L1-root normalised bytes (unit L2 norm / 512)."""
-    from relpose_cli.inference.colmap_engine import _sift
-
-    yy, xx = np.mgrid[0:241, 0:401]
-    img = np.where((xx - 200) ** 2 + (yy - 120) ** 2 <= 12**2, 230, 20).astype(np.uint8)
-    Image.fromarray(img).save(tmp_path / "disc.png")
-    kp, desc = _sift(tmp_path / "disc.png", None, 200, 100)
-    assert kp.shape[1] == 6 and desc.shape == (len(kp), 128) and desc.dtype == np.uint8
-    nearest = kp[np.argmin(np.hypot(kp[:, 0] - 200.5, kp[:, 1] - 120.5))]
-    assert np.hypot(nearest[0] - 200.5, nearest[1] - 120.5) < 1.0
-    norms = np.linalg.norm(desc.astype(np.float64) / 512, axis=1)
-    assert np.allclose(norms, 1.0, atol=0.02)
-    Image.fromarray(np.zeros((241, 401), np.uint8)).save(tmp_path / "none.png")
-    assert len(_sift(tmp_path / "disc.png", tmp_path / "none.png", 200, 100)[0]) == 0
-
-
 def test_sift_upsamples_only_small_photos():
     from relpose_cli.inference.colmap_engine import UPSAMPLED_SIZE, sift_scale
 
@@ -335,10 +311,8 @@ def test_given_masks_become_the_colmap_mask_files(tmp_path):
     assert not _write_masks(masks, names, sizes, None, [None] * 4)
 
 
-@pytest.mark.parametrize("extractor", ["opencv", "colmap"])
-def test_reconstruct_hands_the_extractor_the_masks(monkeypatch, tmp_path, extractor):
+def test_reconstruct_hands_the_extractor_the_masks(monkeypatch, tmp_path):
     pycolmap = pytest.importorskip("pycolmap")
-    from relpose_cli.inference import colmap_engine
 
     seen = {}
 
@@ -347,13 +321,7 @@ def test_reconstruct_hands_the_extractor_the_masks(monkeypatch, tmp_path, extrac
         seen.update({n: np.asarray(Image.open(folder / f"{n}.png")) > 0 for n in image_names})
         raise RuntimeError("stop here")
 
-    def capture_one(path, mask_path, read_size, n_features):
-        seen[path.name] = np.asarray(Image.open(mask_path)) > 0
-        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
-
-    monkeypatch.setattr(colmap_engine, "EXTRACTOR", extractor)
     monkeypatch.setattr(pycolmap, "extract_features", capture)
-    monkeypatch.setattr(colmap_engine, "_sift", capture_one)
     paths = _blank_photos(tmp_path, 2, 50)
     obj = np.zeros((50, 50), bool)
     obj[20:30, 20:30] = True

@@ -442,7 +442,7 @@ def keypoint_region(photo_set: PhotoSet
     On a walk around the object (the usual capture) the whole photos (None, None): the
     background is part of the same rigid scene, and on the real sets (posed/gold_cape, the CO3D
     frames) it registered as many images as the object boxes or more, one more CO3D draw
-    (bench/feature_region.py). When the background stands still (`background.still_background`:
+    (docs/experiments.md). When the background stands still (`background.still_background`:
     a turntable, where features off the object give the room's rotation) the object only: its
     masks where the set has them (None for photos without one), and each crop's square box."""
     from relpose_cli.data.background import still_background

@@ -16,15 +16,13 @@ called, and a missing pycolmap or a failed reconstruction is one warning line an
 result, never an error.
 
 Which mapper (`incremental_mapping` or the global `global_mapping`) is measured in
-`bench/colmap_paths.py`; see RESULTS.md.
+docs/experiments.md ("pycolmap's paths on gold_cape").
 """
 
 from __future__ import annotations
 
-import os
 import tempfile
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,7 +45,7 @@ MAPPERS = ("global", "incremental")
 # first octave only for photos whose long side (so capped) is under UPSAMPLE_BELOW: the upsampled
 # octave is what registers the 512-px renders and the 1000-px gold_cape photos, while on the CO3D
 # frames (1265-1892 px) first octave 0 registered as many images or more at a third of the time
-# (bench/sift_budget.py, bench/feature_region.py, RESULTS.md). Photos that are upsampled are read
+# (docs/experiments.md). Photos that are upsampled are read
 # at most UPSAMPLED_SIZE px on the long side first: on gold_cape (1000 px, 8 cells) and on
 # 1000-px renders (24 cells) that registered as well on average at half the time.
 MAX_IMAGE_SIZE = 1600
@@ -55,17 +53,6 @@ MAX_FEATURES = 8192
 UPSAMPLE_BELOW = 1200
 UPSAMPLED_SIZE = 640
 FIRST_OCTAVE: int | None = None  # None: by the photos' size, as above; a bench may force one
-# Who computes the SIFT features: pycolmap.extract_features ("colmap") or OpenCV's SIFT
-# ("opencv", written into COLMAP's database, which matches, verifies and maps the features as its
-# own: Lowe's detector, edge threshold 10, COLMAP's L1-root descriptor bytes, always from the
-# upsampled octave). OpenCV's contrastThreshold rejects |DoG| below a third of it; its default
-# 0.04 kept a tenth of COLMAP's keypoints on a weakly textured render, 0.012 about as many. It
-# halved the reconstruction's time but registered fewer images than COLMAP's SIFT in several
-# cells (gold_cape N = 20: 35 against 37 images over 4 draws, hybrid Acc@30 32.9 against 36.2 %;
-# a CO3D backpack triple lost; bench/engine_variants.py, RESULTS.md "Hybrid v2, eighth stage"),
-# so pycolmap's SIFT stays the engine's and OpenCV's is kept for that bench.
-EXTRACTOR = "colmap"
-OPENCV_CONTRAST = 0.012
 # RANSAC trials of the two-view verification (COLMAP's cap is 10,000). With one shared camera
 # its verification of 20 gold_cape photos took 26 s, 2.4x the same photos with a camera each,
 # mostly on pairs that fail; 2,500 kept all 19 verified pairs in 7 s, 1,000 lost 2.
@@ -74,7 +61,7 @@ VERIFY_TRIALS = 2500
 # in full (pair_shortlist.py); False matches every pair (a bench's baseline).
 SHORTLIST = True
 # Object masks are shrunk by 2% of the long side: keypoints on the silhouette see the background
-# too, which stands still on a turntable and pulls towards the room (bench/turntable_still.py).
+# too, which stands still on a turntable and pulls towards the room (docs/experiments.md).
 MASK_MARGIN = -0.02
 MIN_KEPT = 0.25  # a shrunk mask keeping less of the object than this: the mask as given
 # A registered camera is kept only where the geometry pins it down: it observes at least
@@ -116,7 +103,7 @@ def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
                seed: int) -> dict:
     """pycolmap's global or incremental mapper on a matched database -> its reconstructions."""
     # One thread: the mappers' threads make runs differ by degrees; mapping takes < 1 s of a
-    # 20-photo reconstruction (bench/sift_budget.py), extraction and matching keep theirs.
+    # 20-photo reconstruction (docs/experiments.md), extraction and matching keep theirs.
     if mapper == "global":
         opts = pycolmap.GlobalPipelineOptions()
         opts.random_seed = seed
@@ -259,68 +246,6 @@ def _write_masks(folder: Path, names: Sequence[str], sizes: Sequence[tuple[int, 
     return True
 
 
-def _read_size(sizes: Sequence[tuple[int, int]]) -> int:
-    """The long side OpenCV's SIFT reads the photos at: COLMAP's first octave -1 at `sift_scale`'s
-    size is OpenCV's own upsampled octave there; COLMAP's octave 0 is OpenCV's at half the size."""
-    size, octave = sift_scale(sizes)
-    return size if octave < 0 else size // 2 ** (octave + 1)
-
-
-def _sift(path: Path, mask_path: Path | None, read_size: int, n_features: int
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """OpenCV SIFT of one photo as COLMAP stores it: keypoints (n, 6) = x, y (COLMAP's pixel
-    convention, the photo's own pixels) and the affine shape a11, a12, a21, a22 of the scale
-    and orientation; descriptors (n, 128) uint8, COLMAP's L1-root normalisation times 512."""
-    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
-    if grey is None:
-        raise ValueError(f"OpenCV cannot read {path.name}")
-    h, w = grey.shape
-    factor = min(1.0, read_size / max(h, w))
-    small = grey if factor == 1.0 else cv2.resize(
-        grey, (max(1, round(w * factor)), max(1, round(h * factor))), interpolation=cv2.INTER_AREA)
-    mask = None
-    if mask_path is not None:
-        mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
-        mask = cv2.resize(mask, small.shape[::-1], interpolation=cv2.INTER_NEAREST)
-    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=OPENCV_CONTRAST)
-    keypoints, desc = sift.detectAndCompute(small, mask)
-    if not keypoints:
-        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
-    sx, sy = w / small.shape[1], h / small.shape[0]
-    raw = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in keypoints], np.float64)
-    scale, angle = 0.5 * sx * raw[:, 2], np.radians(raw[:, 3])  # OpenCV's size is 2 sigma
-    cos, sin = scale * np.cos(angle), scale * np.sin(angle)
-    # OpenCV puts pixel centres at integers, COLMAP at +0.5
-    kp = np.stack([(raw[:, 0] + 0.5) * sx, (raw[:, 1] + 0.5) * sy, cos, -sin, sin, cos],
-                  axis=1).astype(np.float32)
-    desc = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
-    desc = np.minimum(np.round(512.0 * np.sqrt(desc)), 255).astype(np.uint8)
-    return kp, desc
-
-
-def _extract_opencv(pycolmap, db: Path, images: Path, mask_dir: Path | None,
-                    sizes: Sequence[tuple[int, int]]) -> None:
-    """Every image of the database gets OpenCV SIFT keypoints and descriptors (one photo per
-    core at a time: OpenCV releases the GIL)."""
-    read_size = _read_size(sizes)
-    database = pycolmap.Database.open(db)
-    try:
-        listed = sorted(database.read_all_images(), key=lambda im: im.image_id)
-
-        def one(im):
-            mask = mask_dir / f"{im.name}.png" if mask_dir is not None else None
-            return _sift(images / im.name, mask, read_size, MAX_FEATURES)
-
-        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-            for im, (kp, desc) in zip(listed, pool.map(one, listed), strict=True):
-                database.write_keypoints(im.image_id, kp)
-                database.write_descriptors(
-                    im.image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT,
-                                                             desc))
-    finally:
-        database.close()
-
-
 def reconstruct(
     paths: Sequence[Path],
     sizes: Sequence[tuple[int, int]],
@@ -399,12 +324,9 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             pycolmap.Database.open(db).close()
             pycolmap.import_images(db, images, camera_mode=mode, image_names=names,
                                    options=reader)
-            if EXTRACTOR == "opencv":
-                _extract_opencv(pycolmap, db, images, mask_dir if masked else None, sizes)
-            else:
-                pycolmap.extract_features(db, images, image_names=names, camera_mode=mode,
-                                          reader_options=reader, extraction_options=extraction,
-                                          device=pycolmap.Device.cpu)
+            pycolmap.extract_features(db, images, image_names=names, camera_mode=mode,
+                                      reader_options=reader, extraction_options=extraction,
+                                      device=pycolmap.Device.cpu)
             verification = pycolmap.TwoViewGeometryOptions()
             verification.ransac.max_num_trials = VERIFY_TRIALS
             verification.ransac.random_seed = seed  # its default (-1) draws a new seed per run

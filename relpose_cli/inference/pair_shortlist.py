@@ -5,7 +5,7 @@ most of a reconstruction's time, and on object-centred captures most pairs do no
 pair is therefore first ranked by a cheap count: mutual nearest neighbours that pass Lowe's
 ratio test among the SHORTLIST_FEATURES largest-scale SIFT features of its two photos. The best
 `share` of all pairs, plus each photo's `per_image` best partners (so no photo is left without
-a chance), are matched in full; bench/pair_shortlist.py measures what that keeps and costs.
+a chance), are matched in full; docs/experiments.md records what that keeps and costs.
 """
 
 from __future__ import annotations
