@@ -125,17 +125,25 @@ def test_lossless_copies_give_the_same_crops(tmp_path):
         assert np.array_equal(a.image, b.image)
 
 
-@pytest.mark.parametrize("kind", ["heic", "cmyk"])
-def test_lossy_copies_read_close_to_the_originals(tmp_path, kind):
+def _lossy_copies(folder: Path, kind: str, n: int) -> list[Path]:
+    """The first n mug photos saved as HEIC (quality 90) or CMYK JPEG (95) in folder -> the
+    originals (the test skips HEIC without pillow-heif)."""
     if kind == "heic" and not heif_available():
         pytest.skip("pillow-heif is not installed")
-    src = sorted((SAMPLE / "images").iterdir())[:3]
+    folder.mkdir(exist_ok=True)
+    src = sorted((SAMPLE / "images").iterdir())[:n]
     for p in src:
         im = Image.open(p).convert("RGB")
         if kind == "heic":
-            im.save(tmp_path / f"{p.stem}.heic", quality=90)
+            im.save(folder / f"{p.stem}.heic", quality=90)
         else:
-            im.convert("CMYK").save(tmp_path / f"{p.stem}.jpg", quality=95)
+            im.convert("CMYK").save(folder / f"{p.stem}.jpg", quality=95)
+    return src
+
+
+@pytest.mark.parametrize("kind", ["heic", "cmyk"])
+def test_lossy_copies_read_close_to_the_originals(tmp_path, kind):
+    src = _lossy_copies(tmp_path, kind, 3)
     ps = load_photo_set(tmp_path)
     assert len(ps) == 3 and ps.sizes == [(320, 240)] * 3
     for p, q in zip(ps.paths, src, strict=True):
@@ -267,17 +275,8 @@ def test_lossless_copies_solve_to_the_same_cameras(tmp_path):
 
 @pytest.mark.parametrize("kind", ["heic", "cmyk"])
 def test_lossy_copies_solve_every_photo(tmp_path, kind):
-    if kind == "heic" and not heif_available():
-        pytest.skip("pillow-heif is not installed")
-    names = sorted((SAMPLE / "images").iterdir())[:4]
     folder = tmp_path / "set"
-    folder.mkdir()
-    for p in names:
-        im = Image.open(p).convert("RGB")
-        if kind == "heic":
-            im.save(folder / f"{p.stem}.heic", quality=90)
-        else:
-            im.convert("CMYK").save(folder / f"{p.stem}.jpg", quality=95)
+    _lossy_copies(folder, kind, 4)
     doc = _solve(folder, tmp_path / "cams.json")
     assert len(doc["images"]) == 4
     assert all(np.isfinite(im["R_cam_from_world"]).all() for im in doc["images"])
