@@ -101,7 +101,6 @@ def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar) ->
     from relpose_cli.data.folder import load_crops
     from relpose_cli.data.images import to_tensor
     from relpose_cli.inference.pipeline import (
-        build_scorer,
         colmap_hybrid_rotations,
         colmap_only_rotations,
         estimate_rotations,
@@ -109,17 +108,18 @@ def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar) ->
     )
     from relpose_cli.model.weights import load_model, model_id
 
-    # --geometry only needs no network: the crops only give N and the sizes then
-    model = load_model(weights) if opts.geometry != "only" else None
+    if colmap_job is not None:
+        recon = colmap_job.result()
+    # the model is loaded only where the geometry leaves a photo without a camera
+    complete = recon is not None and all(k in recon.rotations for k in range(len(photo_set)))
+    model = (load_model(weights) if opts.geometry == "off" or old is not None
+             or (opts.geometry == "auto" and not complete) else None)
     crops = load_crops(photo_set, model.image_size if model is not None else GEOMETRY_CROP)
     images = to_tensor([c.image for c in crops])
-    if colmap_job is not None and opts.geometry == "auto":
-        scorer = build_scorer(model, images, opts, progress=bar)
-        recon = colmap_job.result()
-        res = colmap_hybrid_rotations(model, images, recon, opts, progress=bar, scorer=scorer)
-    elif colmap_job is not None:
-        recon = colmap_job.result()
-        res = colmap_only_rotations(recon, len(photo_set))
+    if recon is not None and (opts.geometry == "only" or complete):
+        res = colmap_only_rotations(recon, len(photo_set), opts.geometry)
+    elif recon is not None:
+        res = colmap_hybrid_rotations(model, images, recon, opts, progress=bar)
     elif old is None:
         res = estimate_rotations(model, images, opts, progress=bar)
     else:

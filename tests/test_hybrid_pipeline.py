@@ -114,11 +114,11 @@ def test_hybrid_with_too_few_registered_is_the_learned_solve_for_any_method(mode
 
 def test_hybrid_keeps_the_registered_cameras_and_places_the_rest(model):
     images = _images()
-    recon = Reconstruction({k: TRUTH[k] for k in range(3)}, 500.0, unsupported=[3])
+    recon = Reconstruction({k: TRUTH[k] for k in range(3)}, 500.0, weak=[2])
     with torch.no_grad():
         res = pl.colmap_hybrid_rotations(model, images, recon, SMALL)
     assert res.settings["colmap_used"] and res.settings["new"] == [3]
-    assert res.settings["colmap_registered"] == 3 and res.settings["colmap_unsupported"] == 1
+    assert res.settings["colmap_registered"] == 3 and res.settings["colmap_weak"] == 1
     assert relative_rotation_errors(res.rotations[:3], TRUTH[:3]).max() < 1e-6
     assert torch.allclose(res.rotations[0], torch.eye(3, dtype=res.rotations.dtype))
 
@@ -346,7 +346,7 @@ def test_solve_starts_the_geometry_before_it_imports_torch():
             "from relpose_cli.cli import solve_cmd\n"
             "from relpose_cli.data import autobox, folder\n"
             "from relpose_cli.export import json_io\n"
-            "from relpose_cli.inference import colmap_engine, focal_calibration, pair_shortlist\n"
+            "from relpose_cli.inference import colmap_engine, focal_calibration\n"
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)

@@ -70,6 +70,39 @@ def test_a_wrong_camera_is_dropped_and_right_ones_are_kept():
     assert lc.contradicted_cameras(scorer, wrong) == [3]
 
 
+def test_only_candidates_are_dropped_and_the_others_still_vote():
+    scorer = PeakedScorer(20.0)
+    wrong = {k: TRUTH[k] for k in range(5)}
+    wrong[3] = _turned(TRUTH[3], 120.0)
+    assert lc.contradicted_cameras(scorer, wrong, candidates=[0, 1]) == []
+    assert lc.contradicted_cameras(scorer, wrong, candidates=[3]) == [3]
+
+
+def test_the_check_never_drops_a_well_supported_camera(monkeypatch):
+    """A model whose log density ratios vote against camera 3 on every edge: with camera 3
+    well supported it stays, with it weak it is placed again."""
+    from relpose_cli.model.relpose import tiny_model
+
+    def against_3(scorer, rotations):
+        keys = sorted(rotations)
+        ratio = torch.full((len(keys), len(keys)), 2.0, dtype=torch.float64)
+        ratio[keys.index(3)] = ratio[:, keys.index(3)] = -40.0
+        return keys, ratio.fill_diagonal_(0.0)
+
+    monkeypatch.setattr(lc, "log_density_ratios", against_3)
+    model = tiny_model(32).eval()
+    images = torch.randn(5, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    cams = {k: TRUTH[k].numpy() for k in range(5)}
+    opts = SolveOptions(grid_level=2, coarse_level=1, top_cells=8, check=True)
+    with torch.no_grad():
+        kept = pl.colmap_hybrid_rotations(model, images, Reconstruction(cams, 500.0, weak=[1]),
+                                          opts)
+        placed = pl.colmap_hybrid_rotations(model, images,
+                                            Reconstruction(cams, 500.0, weak=[1, 3]), opts)
+    assert kept.settings["colmap_contradicted"] == [] and kept.settings["new"] == []
+    assert placed.settings["colmap_contradicted"] == [3] and placed.settings["new"] == [3]
+
+
 def test_a_model_that_knows_nothing_vetoes_nothing():
     scorer = PeakedScorer(0.0)
     cams = {k: _turned(TRUTH[k], 40.0 * k) for k in range(5)}
@@ -89,9 +122,9 @@ def test_the_hybrid_places_contradicted_cameras_like_unregistered_ones(monkeypat
 
     model = tiny_model(32).eval()
     images = torch.randn(4, 3, 32, 32, generator=torch.Generator().manual_seed(0))
-    recon = Reconstruction({k: TRUTH[k].numpy() for k in range(4)}, 500.0)
-    monkeypatch.setattr(lc, "contradicted_cameras", lambda scorer, cams: [2])
-    table = SolveOptions(grid_level=2, coarse_level=1, top_cells=8)
+    recon = Reconstruction({k: TRUTH[k].numpy() for k in range(4)}, 500.0, weak=[2])
+    monkeypatch.setattr(lc, "contradicted_cameras", lambda scorer, cams, weak: [2])
+    table = SolveOptions(grid_level=2, coarse_level=1, top_cells=8, check=True)
     with torch.no_grad():
         res = pl.colmap_hybrid_rotations(model, images, recon, table)
         unchecked = pl.colmap_hybrid_rotations(model, images, recon, replace(table, check=False))

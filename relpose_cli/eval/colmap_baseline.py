@@ -58,17 +58,33 @@ def run_colmap(image_dir: Path, work_dir: Path, names: Sequence[str], seed: int 
 
 def run_colmap_mappers(image_dir: Path, work_dir: Path, names: Sequence[str], seed: int = 0,
                        mappers: Sequence[str] = ("incremental", "global"),
+                       max_image_size: int | None = None, mask_dir: Path | None = None,
                        ) -> dict[str, dict[str, np.ndarray]]:
-    """`run_colmap` for several mappers on one extraction and matching: {mapper: registered}."""
+    """`run_colmap` for several mappers on one extraction and matching: {mapper: registered}.
+
+    max_image_size: SIFT's cap on the long side (pycolmap's default, 3200, when None);
+    mask_dir: COLMAP mask files (<image name>.png, white = keep features), as a user passes
+    them. RANSAC is seeded with `seed` (its default draws a new seed per run)."""
     import pycolmap
 
     db = work_dir / "database.db"
+    reader = pycolmap.ImageReaderOptions()
+    if mask_dir is not None:
+        reader.mask_path = str(mask_dir)
+    extraction = pycolmap.FeatureExtractionOptions()
+    if max_image_size is not None:
+        extraction.max_image_size = max_image_size
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
+    pycolmap.set_random_seed(seed)
     try:
         pycolmap.extract_features(
             db, image_dir, image_names=list(names),
-            camera_mode=pycolmap.CameraMode.PER_IMAGE, device=pycolmap.Device.cpu,
+            camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
+            extraction_options=extraction, device=pycolmap.Device.cpu,
         )
-        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db, verification_options=verification,
+                                  device=pycolmap.Device.cpu)
     except Exception as e:  # COLMAP failures count as "nothing registered", like the paper
         logger.warning("COLMAP failed: %s", e)
         return {m: {} for m in mappers}

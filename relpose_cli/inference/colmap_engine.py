@@ -1,22 +1,21 @@
 """pycolmap as the geometric engine: the photos' own reconstruction, where it registers them.
 
-One camera per image size and EXIF phone model (SIMPLE_RADIAL, so COLMAP refines one focal
-length for the photos of one capture, which share their lens; `colmap_images.camera_groups`),
-the photos linked or, where COLMAP cannot read them (HEIC, WebP, AVIF, CMYK, EXIF-rotated) or
-they are above 12 MP, handed over as converted copies (`colmap_images.stage_images`), SIFT
-inside the masks (slightly shrunk) or boxes the caller passes (`folder.keypoint_region`: the
-object on a turntable, whose still background would give the room's rotation; the whole
-photos otherwise), matching of every pair (above ten photos of
-a shortlist, `pair_shortlist`), then a mapper. The largest reconstruction's cameras that the
-geometry pins down (`supported`) are returned by image index; images it leaves out, or every
-image when mapping fails, are simply absent; the model itself (cameras, 2D points, coloured 3D
-points, in the photos' names and pixels) is kept as `Reconstruction.sparse` for the exports'
-points (`sparse_model`, `export.points`). Nothing here imports pycolmap until it is
-called, and a missing pycolmap or a failed reconstruction is one warning line and an empty
-result, never an error.
-
-Which mapper (`incremental_mapping` or the global `global_mapping`) is measured in
-docs/experiments.md ("pycolmap's paths on gold_cape").
+COLMAP's own pipeline is the floor: its features, matching and verification at their defaults
+(SIFT on at most MAX_IMAGE_SIZE px, every pair), then both of its mappers on the one matched
+database, the result registering more images kept (`choose`). Around it: one camera per image
+size and EXIF phone model (SIMPLE_RADIAL, so COLMAP refines one focal length for the photos of
+one capture, which share their lens; `colmap_images.camera_groups`), self-calibrated from the
+view graph without EXIF (`focal_calibration`); the photos linked or, where COLMAP cannot read
+them (HEIC, WebP, AVIF, CMYK, EXIF-rotated) or they are above 12 MP, handed over as converted
+copies (`colmap_images.stage_images`); SIFT inside the masks (slightly shrunk) or boxes the
+caller passes (`folder.keypoint_region`: the object on a turntable, whose still background
+would give the room's rotation; the whole photos otherwise). The kept reconstruction's cameras
+are returned by image index, those the geometry pins down only weakly listed (`supported`);
+images it leaves out, or every image when mapping fails, are simply absent; the model itself
+(cameras, 2D points, coloured 3D points, in the photos' names and pixels) is kept as
+`Reconstruction.sparse` for the exports' points (`sparse_model`, `export.points`). Nothing
+here imports pycolmap until it is called, and a missing pycolmap or a failed reconstruction is
+one warning line and an empty result, never an error.
 """
 
 from __future__ import annotations
@@ -40,37 +39,28 @@ from relpose_cli.inference.colmap_images import (
 from relpose_cli.inference.sparse_model import colour_points, sparse_from_pycolmap
 from relpose_cli.log import logger
 
-MAPPERS = ("global", "incremental")
-# SIFT on at most MAX_IMAGE_SIZE pixels on the long side, 8192 features, and COLMAP's upsampled
-# first octave only for photos whose long side (so capped) is under UPSAMPLE_BELOW: the upsampled
-# octave is what registers the 512-px renders and the 1000-px gold_cape photos, while on the CO3D
-# frames (1265-1892 px) first octave 0 registered as many images or more at a third of the time
-# (docs/experiments.md). Photos that are upsampled are read
-# at most UPSAMPLED_SIZE px on the long side first: on gold_cape (1000 px, 8 cells) and on
-# 1000-px renders (24 cells) that registered as well on average at half the time.
-MAX_IMAGE_SIZE = 1600
-MAX_FEATURES = 8192
-UPSAMPLE_BELOW = 1200
-UPSAMPLED_SIZE = 640
-FIRST_OCTAVE: int | None = None  # None: by the photos' size, as above; a bench may force one
-# RANSAC trials of the two-view verification (COLMAP's cap is 10,000). With one shared camera
-# its verification of 20 gold_cape photos took 26 s, 2.4x the same photos with a camera each,
-# mostly on pairs that fail; 2,500 kept all 19 verified pairs in 7 s, 1,000 lost 2.
-VERIFY_TRIALS = 2500
-# Above pair_shortlist.EXHAUSTIVE_UP_TO photos only the pairs most likely to verify are matched
-# in full (pair_shortlist.py); False matches every pair (a bench's baseline).
-SHORTLIST = True
+MAPPERS = ("incremental", "global")
+# The reference pipeline's feature settings, pycolmap 4.2's defaults except SIFT on at most
+# MAX_IMAGE_SIZE px on the long side (so with its upsampled first octave and 8192 features),
+# every pair matched and verified with its default RANSAC: the cheaper settings tried before
+# (reading small photos at 640 px, a 1600-px cap without upsampling above 1200 px, 2,500
+# verification trials, a pair shortlist above ten photos) were each as good on average on
+# gold_cape and renders but together lost registrations the reference makes on other captures
+# (docs/experiments.md, "Hybrid v3").
+MAX_IMAGE_SIZE = 1000
 # Object masks are shrunk by 2% of the long side: keypoints on the silhouette see the background
 # too, which stands still on a turntable and pulls towards the room (docs/experiments.md).
 MASK_MARGIN = -0.02
 MIN_KEPT = 0.25  # a shrunk mask keeping less of the object than this: the mask as given
-# A registered camera is kept only where the geometry pins it down: it observes at least
+# A registered camera is well supported where the geometry pins it down: it observes at least
 # MIN_POINTS of the model's 3D points, and either WELL_SEEN of them or one two-view edge to
 # another registered image that is a general epipolar geometry (COLMAP's CALIBRATED /
 # UNCALIBRATED) with at least MIN_EDGE_INLIERS inliers. Edges that a homography explains
 # (PLANAR / PANORAMIC) do not count: on renders of boxes the global mapper registered views on
 # such edges alone, with 35-66 points each and tens of degrees wrong, while small baselines are
-# labelled so too and pin their cameras with hundreds of points (RESULTS.md).
+# labelled so too and pin their cameras with hundreds of points (RESULTS.md). Every registered
+# camera is kept (a filter dropping some lost cameras that COLMAP's own pipeline gets right); the
+# others are listed as weak, the only ones the learned check may judge (`SolveOptions.check`).
 MIN_POINTS = 8
 WELL_SEEN = 100
 MIN_EDGE_INLIERS = 30
@@ -86,11 +76,12 @@ class Reconstruction:
 
     rotations: dict[int, np.ndarray] = field(default_factory=dict)
     focal: float | None = None
-    mapper: str = "global"
+    mapper: str = "incremental"
     calibrated_focal: float | None = None  # the view graph's self-calibration, before mapping
     # the focal the calibration's check mapper refined on its own (`Calibration.bundle_adjusted`)
     bundle_adjusted_focal: float | None = None
-    unsupported: list[int] = field(default_factory=list)  # registered, dropped by `supported`
+    weak: list[int] = field(default_factory=list)  # registered, not well supported (`supported`)
+    counts: dict[str, int] = field(default_factory=dict)  # images each mapper registered
     verified_edges: int = 0  # general two-view edges with >= focal_calibration.MIN_INLIERS
     # each registered image's focal in photo pixels (its camera's: one per size and EXIF model)
     focals: dict[int, float] = field(default_factory=dict)
@@ -118,26 +109,38 @@ def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
 def _largest(maps: dict, index: dict[str, int], edges: Sequence[tuple[int, int, int]],
              mapper: str, scales: Sequence[tuple[float, float]] | None = None
              ) -> tuple[Reconstruction, object | None]:
-    """The mapper's largest reconstruction as a `Reconstruction` (the cameras `supported`
-    keeps, the others registered listed as unsupported, the shared camera's focal and each
+    """The mapper's largest reconstruction as a `Reconstruction` (every registered camera, the
+    ones `supported` does not pin down listed as weak, the shared camera's focal and each
     registered image's, in photo pixels: `scales` are photo pixels per staged pixel), and that
     pycolmap model (None when nothing registered)."""
     best, model = Reconstruction(mapper=mapper), None
     for rec in maps.values():
         posed = {index[im.name]: im for im in rec.images.values()
                  if im.has_pose and im.name in index}
-        if len(posed) > len(best.rotations) + len(best.unsupported):
+        if len(posed) > len(best.rotations):
             keep = supported({k: im.num_points3D for k, im in posed.items()}, edges)
             focals = {k: scale_focal(float(im.camera.params[0]),
                                      scales[k] if scales is not None else (1.0, 1.0))
                       for k, im in posed.items()}
             shared = len(rec.cameras) == 1 and focals
             best = Reconstruction(
-                {k: np.asarray(posed[k].cam_from_world().rotation.matrix(), np.float64)
-                 for k in keep},
+                {k: np.asarray(im.cam_from_world().rotation.matrix(), np.float64)
+                 for k, im in posed.items()},
                 next(iter(focals.values())) if shared else None, mapper,
-                unsupported=sorted(set(posed) - set(keep)), focals=focals)
+                weak=sorted(set(posed) - set(keep)), focals=focals)
             model = rec
+    return best, model
+
+
+def choose(results: dict[str, tuple[Reconstruction, object | None]]
+           ) -> tuple[Reconstruction, object | None]:
+    """The mapper result to keep: the one registering more images, the incremental mapper on a
+    tie (on 50 frames of a figurine video both registered 49, the global one right on 0.54 of
+    the pairs, the incremental one on all). `counts` records what each registered."""
+    counts = {m: len(r.rotations) for m, (r, _) in results.items()}
+    mapper = max(results, key=lambda m: (counts[m], m == "incremental"))
+    best, model = results[mapper]
+    best.counts = counts
     return best, model
 
 
@@ -171,17 +174,6 @@ def _general_edges(pycolmap, database: Path, index: dict[str, int]) -> list[tupl
             i1, i2 = pycolmap.pair_id_to_image_pair(pair_id)
             edges.append((index[names[i1]], index[names[i2]], len(geometry.inlier_matches)))
     return edges
-
-
-def sift_scale(sizes: Sequence[tuple[int, int]]) -> tuple[int, int]:
-    """(max image size, first octave) of COLMAP's SIFT for photos of `sizes`: (UPSAMPLED_SIZE,
-    -1), the image upsampled once, when the longest long side, capped at MAX_IMAGE_SIZE, is
-    under UPSAMPLE_BELOW, else (MAX_IMAGE_SIZE, 0). FIRST_OCTAVE, when set, forces the octave
-    at MAX_IMAGE_SIZE."""
-    if FIRST_OCTAVE is not None:
-        return MAX_IMAGE_SIZE, FIRST_OCTAVE
-    longest = min(max(max(s) for s in sizes), MAX_IMAGE_SIZE)
-    return (UPSAMPLED_SIZE, -1) if longest < UPSAMPLE_BELOW else (MAX_IMAGE_SIZE, 0)
 
 
 def grow_mask(mask: np.ndarray, margin: float = MASK_MARGIN) -> np.ndarray:
@@ -251,7 +243,7 @@ def reconstruct(
     sizes: Sequence[tuple[int, int]],
     boxes: Sequence | None = None,
     orientations: Sequence[int] | None = None,
-    mapper: str = "global",
+    mapper: str = "auto",
     seed: int = 0,
     masks: Sequence | None = None,
     mask_margin: float = MASK_MARGIN,
@@ -269,14 +261,16 @@ def reconstruct(
     whole image). focal: a known focal in pixels (--focal, EXIF) the shared camera starts from;
     without it the focal is self-calibrated from the view graph (`focal_calibration`) before
     mapping, and the mapper refines it either way. models: each photo's EXIF "Make Model"
-    (`PhotoSet.camera_models`): one camera per (size, model), `colmap_images.camera_groups`."""
-    if mapper not in MAPPERS:
+    (`PhotoSet.camera_models`): one camera per (size, model), `colmap_images.camera_groups`.
+    mapper: "auto" runs both MAPPERS on the matched database and keeps one (`choose`), or
+    the one named."""
+    if mapper != "auto" and mapper not in MAPPERS:
         raise ValueError(f"unknown mapper {mapper!r}")
     try:
         import pycolmap
     except ImportError:
         logger.warning("pycolmap is not installed: solving from the learned energies only")
-        return Reconstruction(mapper=mapper)
+        return Reconstruction()
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # COLMAP logs every step: keep its lines off the terminal
     try:
@@ -290,7 +284,6 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
                  masks=None, mask_margin: float = MASK_MARGIN,
                  focal: float | None = None, models=None) -> Reconstruction:
     from relpose_cli.inference.focal_calibration import MIN_INLIERS, Calibration, calibrate
-    from relpose_cli.inference.pair_shortlist import choose_pairs
 
     pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
     groups = camera_groups(sizes, models)
@@ -308,8 +301,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
         if masked:
             reader.mask_path = str(mask_dir)
         extraction = pycolmap.FeatureExtractionOptions()
-        extraction.max_image_size, extraction.sift.first_octave = sift_scale(sizes)
-        extraction.sift.max_num_features = MAX_FEATURES
+        extraction.max_image_size = MAX_IMAGE_SIZE
         shared = len(set(groups)) == 1  # one camera for the set
         if focal is not None and shared:
             w, h = staged.sizes[0]
@@ -328,26 +320,25 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
                                       reader_options=reader, extraction_options=extraction,
                                       device=pycolmap.Device.cpu)
             verification = pycolmap.TwoViewGeometryOptions()
-            verification.ransac.max_num_trials = VERIFY_TRIALS
             verification.ransac.random_seed = seed  # its default (-1) draws a new seed per run
-            pairs = choose_pairs(pycolmap, db, names) if SHORTLIST else None
-            if pairs is None:
-                pycolmap.match_exhaustive(db, verification_options=verification,
-                                          device=pycolmap.Device.cpu)
-            else:
-                listed = tmp_path / "pairs.txt"
-                listed.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-                pycolmap.match_image_pairs(
-                    db, pairing_options=pycolmap.ImportedPairingOptions(match_list_path=listed),
-                    verification_options=verification, device=pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(db, verification_options=verification,
+                                      device=pycolmap.Device.cpu)
             if focal is None and shared:
                 calibration = calibrate(pycolmap, db, seed=seed)
             index = {n: k for k, n in enumerate(names)}
             edges = _general_edges(pycolmap, db, index)
             # the same count as focal_calibration.count_verified_edges, from the edges in hand
             verified = sum(inliers >= MIN_INLIERS for _, _, inliers in edges)
-            best, model = _largest(run_mapper(pycolmap, db, images, out, mapper, seed), index,
-                                   edges, mapper, staged.scales)
+            results = {}
+            for m in (MAPPERS if mapper == "auto" else (mapper,)):
+                (out / m).mkdir()
+                try:
+                    maps = run_mapper(pycolmap, db, images, out / m, m, seed)
+                except Exception as e:  # noqa: BLE001 - the other mapper may still work
+                    logger.info("COLMAP's %s mapper failed (%s)", m, e)
+                    maps = {}
+                results[m] = _largest(maps, index, edges, m, staged.scales)
+            best, model = choose(results)
             if model is not None and KEEP_MODEL:
                 try:
                     best.sparse = sparse_from_pycolmap(model, None, index, paths,
@@ -357,12 +348,11 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
                     logger.warning("cannot keep the reconstruction's points (%s)", e)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError
             logger.warning("COLMAP reconstruction failed (%s): learned energies only", e)
-            return Reconstruction(mapper=mapper)
+            return Reconstruction()
     best.calibrated_focal = scale_focal(calibration.focal, staged.scales[0])
     best.bundle_adjusted_focal = scale_focal(calibration.bundle_adjusted, staged.scales[0])
     best.verified_edges = verified
-    logger.info("COLMAP (%s mapper) registered %d of %d images, %d of them with too little "
-                "support (focal %s, view graph %s)", best.mapper,
-                len(best.rotations) + len(best.unsupported), len(paths), len(best.unsupported),
-                best.focal, calibration.focal)
+    logger.info("COLMAP registered %s of %d images; kept the %s mapper's, %d of them weakly "
+                "supported (focal %s, view graph %s)", best.counts, len(paths), best.mapper,
+                len(best.weak), best.focal, calibration.focal)
     return best

@@ -22,7 +22,7 @@ backpack frames that COLMAP gets right) it threw the right geometry away (RESULT
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor
@@ -53,17 +53,23 @@ def log_density_ratios(scorer, rotations: Mapping[int, Tensor]) -> tuple[list[in
     return keys, out + out.T
 
 
-def contradicted_cameras(scorer, rotations: Mapping[int, Tensor]) -> list[int]:
+def contradicted_cameras(scorer, rotations: Mapping[int, Tensor],
+                         candidates: Sequence[int] | None = None) -> list[int]:
     """The cameras of `rotations` ({index: R_cam_from_world}) the model contradicts (see the
-    module docstring), in the order they were dropped."""
+    module docstring), in the order they were dropped. candidates: the only cameras that may be
+    dropped (all when None); the others still vote."""
     keys, ratio = log_density_ratios(scorer, rotations)
     against = ratio < CONTRADICTED
     alive = list(range(len(keys)))
+    allowed = set(keys if candidates is None else candidates)
     dropped: list[int] = []
     while len(alive) > 1:
         sub = against[alive][:, alive].double()
         share = sub.sum(1) / (len(alive) - 1)
-        worst = max(range(len(alive)),
+        open_ = [a for a in range(len(alive)) if keys[alive[a]] in allowed]
+        if not open_:
+            break
+        worst = max(open_,
                     key=lambda a: (float(share[a]), -float(ratio[alive[a], alive].sum())))
         if float(share[worst]) <= 0.5:
             break

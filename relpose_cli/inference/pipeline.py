@@ -197,8 +197,9 @@ def colmap_hybrid_rotations(
 ) -> SolveResult:
     """Hybrid v2 (`relpose solve`'s default): COLMAP's cameras kept, the learned energies place
     the rest. scorer: the images' `build_scorer` when it is already built (pair_term unused).
-    opts.check: first drop the cameras the learned model contradicts (`learned_check`); they are
-    placed like unregistered ones.
+    opts.check: first drop the weakly supported cameras (`Reconstruction.weak`) the learned
+    model contradicts (`learned_check`); they are placed like unregistered ones. A well
+    supported camera is never dropped.
 
     recon: a `colmap_engine.Reconstruction` of the same N images. The learned solve is
     `estimate_rotations` with the same options; with fewer than MIN_REGISTERED registered
@@ -214,11 +215,13 @@ def colmap_hybrid_rotations(
         scorer = build_scorer(model, images, opts, progress, pair_term)
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
-    contradicted = (learned_check.contradicted_cameras(scorer, registered)
-                    if opts.check and len(registered) >= MIN_REGISTERED else [])
+    weak = [k for k in recon.weak if k in registered]
+    contradicted = (learned_check.contradicted_cameras(scorer, registered, weak)
+                    if opts.check and weak and len(registered) >= MIN_REGISTERED else [])
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
+             "colmap_counts": dict(recon.counts),  # images each mapper registered
              "colmap_registered": len(registered),
-             "colmap_unsupported": len(recon.unsupported),  # registered, too little support
+             "colmap_weak": len(weak),  # registered, not well supported
              "colmap_contradicted": contradicted,  # the learned model's veto (learned_check)
              "colmap_verified_edges": recon.verified_edges}
     for k in contradicted:
@@ -255,10 +258,10 @@ def colmap_hybrid_rotations(
     return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)
 
 
-def colmap_only_rotations(recon, n: int) -> SolveResult:
-    """The reconstruction alone (`--geometry only`, no model): registered cameras as COLMAP has
-    them, gauged so the first registered one is I; every other image gets I and confidence 0
-    (one warning line names how many)."""
+def colmap_only_rotations(recon, n: int, geometry: str = "only") -> SolveResult:
+    """The reconstruction alone, no model (`--geometry only`, or "auto" when it registered every
+    image): registered cameras as COLMAP has them, gauged so the first registered one is I;
+    every other image gets I and confidence 0 (one warning line names how many)."""
     registered = sorted(k for k in recon.rotations if 0 <= k < n)
     R = torch.eye(3, dtype=torch.float64).repeat(n, 1, 1)
     confidence = torch.zeros(n, dtype=torch.float64)
@@ -268,12 +271,13 @@ def colmap_only_rotations(recon, n: int) -> SolveResult:
             R[k] = orthonormalise(torch.as_tensor(recon.rotations[k], dtype=torch.float64) @ anchor)
             confidence[k] = 1.0
     if len(registered) < n:
-        dropped = (f" ({len(recon.unsupported)} more with too little support)"
-                   if recon.unsupported else "")
-        logger.warning("--geometry only: COLMAP registered %d of %d images%s; the others keep "
-                       "the identity rotation (confidence 0)", len(registered), n, dropped)
-    settings = {"method": "colmap", "geometry": "only", "colmap_mapper": recon.mapper,
+        logger.warning("--geometry only: COLMAP registered %d of %d images; the others keep "
+                       "the identity rotation (confidence 0)", len(registered), n)
+    settings = {"method": "colmap", "geometry": geometry, "colmap_mapper": recon.mapper,
+                "colmap_counts": dict(recon.counts),
                 "colmap_registered": len(registered),
-                "colmap_unsupported": len(recon.unsupported),
+                "colmap_weak": len(recon.weak),
                 "colmap_verified_edges": recon.verified_edges}
+    if geometry == "auto":
+        settings["colmap_used"] = True
     return SolveResult(R, confidence, [], None, settings)

@@ -1,0 +1,405 @@
+"""Bench: the battery. `relpose solve`'s default against COLMAP's defaults and the learned model,
+on captures shot the ways people shoot them.
+
+    python bench/battery.py render /tmp/battery            # the rendered captures (~3 min)
+    python bench/battery.py run SET ... --jsonl rows.jsonl [--ns 3,5,10,20] [--draws 4]
+    python bench/battery.py report rows.jsonl ...
+
+A SET is a folder (images/, cameras_gt.json, optional masks/), optionally `@PX` (a copy with
+the long side at PX pixels, made once under --cache), `:nomask` (the masks left out) and
+`:colmap` (no cameras of its own, e.g. a CO3D sequence: the reference cameras are COLMAP's on
+all of its frames, the mapper registering more, incremental on a tie; only the frames it
+registers are drawn). Per cell (set, N) the uniform frames and --draws random draws; per draw:
+
+- `reference`: pycolmap 4.2's own pipeline, its defaults except SIFT on at most 1000 px
+  (`eval.colmap_baseline.run_colmap_mappers`: a camera per image, exhaustive matching, default
+  verification), the set's masks as given where the cell has them, then the incremental and
+  the global mapper on the same database; unregistered photos get the identity (the paper's
+  rule);
+- `default`: `relpose solve`'s defaults (in process, `api.solve`); `kept` counts the cameras
+  cams.json takes from the reconstruction (`source` "reconstruction");
+- `learned`: the learned model alone (`--geometry off`), and on the same pairwise table the
+  learned check's verdict on the default's weakly supported cameras (right: it contradicts a
+  camera > 30 degrees off, or passes one that is not).
+
+Rows are appended to --jsonl one per (set, N, draw, method) and skipped when already there, so
+a run can stop and go on. `report` prints the per-cell means with standard errors and checks the
+acceptance rules of the hybrid v3 issue draw by draw.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import CONVENTION, linked, machine_load  # noqa: E402
+
+from relpose_cli.data.folder import GT_FILE, load_photo_set  # noqa: E402
+from relpose_cli.data.sampling import draws  # noqa: E402
+
+METHODS = ("reference", "default", "learned")
+REFERENCE_SIZE = 1000  # SIFT's cap of the reference pipeline, as in the issue
+
+
+# ---------------------------------------------------------------- sets
+
+
+def parse_set(spec: str, cache: Path) -> tuple[str, Path, bool, bool]:
+    """SET -> (label, folder with images/ and cameras_gt.json, with masks, colmap reference)."""
+    flags = spec.split(":")
+    path, _, px = flags[0].partition("@")
+    src = Path(path)
+    if not (src / "images").is_dir():
+        raise SystemExit(f"{src}: no images/ folder")
+    colmap = "colmap" in flags[1:]
+    label = "/".join(src.parts[-2:]) + (f"@{px}" if px else "") + (
+        ":nomask" if "nomask" in flags[1:] else "")
+    root = src
+    if colmap:
+        root = colmap_truth(src, cache / ("truth-" + "-".join(src.parts[-2:])))
+    if px:
+        root = scaled_copy(root, int(px), cache / ("-".join(src.parts[-2:]) + f"@{px}"))
+    masks = "nomask" not in flags[1:] and (root / "masks").is_dir()
+    return label, root, masks, colmap
+
+
+def scaled_copy(src: Path, px: int, dst: Path) -> Path:
+    """dst: src's photos and masks with the long side at px pixels, cameras_gt.json's K scaled."""
+    if (dst / GT_FILE).is_file():
+        return dst
+    tmp = dst.with_name(dst.name + ".part")
+    shutil.rmtree(tmp, ignore_errors=True)
+    gt = json.loads((src / GT_FILE).read_text())
+    for sub, resample in (("images", Image.Resampling.LANCZOS),
+                          ("masks", Image.Resampling.NEAREST)):
+        if not (src / sub).is_dir():
+            continue
+        (tmp / sub).mkdir(parents=True)
+        for p in sorted((src / sub).iterdir()):
+            im = Image.open(p)
+            s = px / max(im.size)
+            im.resize((round(im.width * s), round(im.height * s)), resample).save(
+                tmp / sub / (p.stem + (".png" if sub == "masks" else ".jpg")), quality=95)
+    for fr in gt["frames"]:
+        s = px / max(fr["width"], fr["height"])
+        fr["file"] = "images/" + Path(fr["file"]).stem + ".jpg"
+        fr["width"], fr["height"] = round(fr["width"] * s), round(fr["height"] * s)
+        fr["K"] = (np.diag([s, s, 1.0]) @ np.asarray(fr["K"])).tolist()
+    (tmp / GT_FILE).write_text(json.dumps(gt))
+    tmp.rename(dst)
+    return dst
+
+
+def colmap_truth(src: Path, dst: Path) -> Path:
+    """dst: the frames of src that the reference pipeline registers from all of them (both
+    mappers; the one registering more, incremental on a tie), with masks and a cameras_gt.json
+    of its rotations."""
+    from relpose_cli.eval.colmap_baseline import run_colmap_mappers
+
+    if (dst / GT_FILE).is_file():
+        return dst
+    ps = load_photo_set(src, box="whole")
+    with tempfile.TemporaryDirectory(prefix="relpose-truth-") as tmp:
+        names = linked(ps.paths, Path(tmp) / "images")
+        regs = run_colmap_mappers(Path(tmp) / "images", Path(tmp), names, 0,
+                                  max_image_size=REFERENCE_SIZE)
+    mapper = max(("incremental", "global"), key=lambda m: (len(regs[m]), m == "incremental"))
+    reg = regs[mapper]
+    tmp_dst = dst.with_name(dst.name + ".part")
+    shutil.rmtree(tmp_dst, ignore_errors=True)
+    (tmp_dst / "images").mkdir(parents=True)
+    frames = []
+    for k, name in enumerate(names):
+        if name not in reg:
+            continue
+        p = ps.paths[k]
+        (tmp_dst / "images" / p.name).symlink_to(p.resolve())
+        mask = src / "masks" / f"{p.stem}.png"
+        if mask.is_file():
+            (tmp_dst / "masks").mkdir(exist_ok=True)
+            (tmp_dst / "masks" / mask.name).symlink_to(mask.resolve())
+        w, h = ps.sizes[k]
+        K = [[float(max(w, h)), 0.0, w / 2], [0.0, float(max(w, h)), h / 2], [0.0, 0.0, 1.0]]
+        frames.append({"file": f"images/{p.name}", "width": w, "height": h, "K": K,
+                       "R": reg[name].tolist(), "t": [0.0, 0.0, 1.0]})
+    (tmp_dst / GT_FILE).write_text(json.dumps({"convention": CONVENTION, "frames": frames}))
+    tmp_dst.rename(dst)
+    print(f"{src}: the reference ({mapper}) registers {len(frames)} of {len(names)} frames")
+    return dst
+
+
+def link_draw(root: Path, names: list[str], masks: bool, dst: Path) -> None:
+    """dst/images (+ masks/) and cameras_gt.json of the photos `names` of root, as symlinks."""
+    (dst / "images").mkdir(parents=True)
+    for name in names:
+        (dst / "images" / name).symlink_to((root / "images" / name).resolve())
+        mask = root / "masks" / (Path(name).stem + ".png")
+        if masks and mask.is_file():
+            (dst / "masks").mkdir(exist_ok=True)
+            (dst / "masks" / mask.name).symlink_to(mask.resolve())
+    (dst / GT_FILE).symlink_to((root / GT_FILE).resolve())
+
+
+# ---------------------------------------------------------------- methods
+
+
+def scores(R: np.ndarray, R_gt: np.ndarray) -> dict[str, float]:
+    from relpose_cli.inference.pipeline import pairwise_accuracy
+
+    acc = pairwise_accuracy(R, R_gt)
+    return {"acc15": acc[15.0], "acc30": acc[30.0]}
+
+
+def run_reference(folder: Path, masks: bool, R_gt: np.ndarray, names: list[str]) -> dict:
+    from relpose_cli.eval.colmap_baseline import run_colmap_mappers
+
+    t = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="relpose-ref-") as tmp:
+        mask_dir = None
+        if masks and (folder / "masks").is_dir():
+            mask_dir = Path(tmp) / "masks"
+            mask_dir.mkdir()
+            for name in names:
+                m = Image.open(folder / "masks" / (Path(name).stem + ".png")).convert("L")
+                m.point(lambda v: 255 if v > 127 else 0).save(mask_dir / f"{name}.png")
+        regs = run_colmap_mappers(folder / "images", Path(tmp), names, 0,
+                                  max_image_size=REFERENCE_SIZE, mask_dir=mask_dir)
+    row: dict = {"seconds": time.perf_counter() - t}
+    for mapper, reg in regs.items():
+        R = np.stack([reg.get(n, np.eye(3)) for n in names])
+        row[mapper] = {"registered": len(reg), **scores(R, R_gt)}
+    return row
+
+
+def run_default(folder: Path, R_gt: np.ndarray) -> tuple[dict, object]:
+    from relpose_cli import api
+
+    t = time.perf_counter()
+    sol = api.solve(folder)
+    row = {"seconds": time.perf_counter() - t, **scores(sol.cameras.R, R_gt)}
+    sources = [f.get("source") for f in sol.fields] if sol.fields else []
+    row["kept"] = sum(s == "reconstruction" for s in sources)
+    solver = sol.cameras.meta.get("solver", {})
+    for key in ("colmap_mapper", "colmap_registered", "colmap_weak", "colmap_contradicted",
+                "colmap_counts", "colmap_used"):
+        if key in solver:
+            row[key] = solver[key]
+    return row, sol
+
+
+def run_learned(folder: Path, R_gt: np.ndarray, sol) -> dict:
+    """The learned model alone, and its check's verdict on the default's weak cameras."""
+    import torch
+
+    from relpose_cli.data.folder import load_crops
+    from relpose_cli.data.images import to_tensor
+    from relpose_cli.inference import learned_check
+    from relpose_cli.inference.options import SolveOptions
+    from relpose_cli.inference.pipeline import build_scorer, solve_on
+    from relpose_cli.model.weights import load_model
+
+    t = time.perf_counter()
+    model = load_model(None)
+    ps = sol.photos
+    images = to_tensor([c.image for c in load_crops(ps, model.image_size)])
+    with torch.no_grad():
+        scorer = build_scorer(model, images, SolveOptions(geometry="off"))
+        R = solve_on(scorer, SolveOptions(geometry="off")).rotations.numpy()
+    row = {"seconds": time.perf_counter() - t, **scores(R, R_gt)}
+    recon = sol.reconstruction
+    weak = list(getattr(recon, "weak", []) or []) if recon is not None else []
+    if weak and len(recon.rotations) >= 3:
+        registered = {k: torch.as_tensor(r) for k, r in recon.rotations.items()}
+        with torch.no_grad():
+            flagged = set(learned_check.contradicted_cameras(scorer, registered))
+        right = wrong = 0
+        for k in weak:
+            off = camera_error(recon.rotations, R_gt, k) > 30.0
+            right += (k in flagged) == off
+            wrong += (k in flagged) != off
+        row["check"] = {"weak": len(weak), "right": right, "wrong": wrong,
+                        "flagged": sorted(int(k) for k in flagged & set(weak))}
+    return row
+
+
+def camera_error(rotations: dict, R_gt: np.ndarray, k: int) -> float:
+    """Median error (degrees) of camera k's relative rotations to the other registered ones."""
+    errs = []
+    for j, Rj in rotations.items():
+        if j == k:
+            continue
+        rel, rel_gt = rotations[k] @ Rj.T, R_gt[k] @ R_gt[j].T
+        c = (np.trace(rel @ rel_gt.T) - 1) / 2
+        errs.append(math.degrees(math.acos(float(np.clip(c, -1, 1)))))
+    return float(np.median(errs)) if errs else 0.0
+
+
+def run(args) -> None:
+    import torch
+
+    from relpose_cli.log import logger
+
+    torch.set_num_threads(2)
+    logger.setLevel("ERROR")
+    done = set()
+    if args.jsonl.is_file():
+        for line in args.jsonl.read_text().splitlines():
+            d = json.loads(line)
+            done.add((d["set"], d["n"], d["draw"], d["method"]))
+    print(machine_load(), flush=True)
+    for spec in args.sets:
+        label, root, masks, _ = parse_set(spec, args.cache)
+        src = load_photo_set(root, box="whole")
+        R_all = {n: src.gt[n].R for n in src.names}
+        for n in (int(v) for v in args.ns.split(",")):
+            if n > len(src):
+                continue
+            for draw, idx in draws(len(src), n, args.draws, args.seed):
+                names = [src.names[int(k)] for k in idx]
+                R_gt = np.stack([R_all[m] for m in names])
+                todo = [m for m in args.methods if (label, n, draw, m) not in done]
+                if not todo:
+                    continue
+                with tempfile.TemporaryDirectory(prefix="relpose-battery-") as tmp:
+                    folder = Path(tmp) / "set"
+                    link_draw(root, names, masks, folder)
+                    sol = None
+                    for method in todo:
+                        if method == "reference":
+                            row = run_reference(folder, masks, R_gt, names)
+                        else:
+                            if sol is None:  # the learned row needs the default's solution
+                                drow, sol = run_default(folder, R_gt)
+                            row = drow if method == "default" else run_learned(folder, R_gt, sol)
+                        write(args.jsonl, label, n, draw, method, row)
+                        done.add((label, n, draw, method))
+                        print(f"{label} N={n} {draw} {method}: " + brief(method, row),
+                              flush=True)
+
+
+def write(path: Path, label: str, n: int, draw: str, method: str, row: dict) -> None:
+    with path.open("a") as fh:
+        fh.write(json.dumps({"set": label, "n": n, "draw": draw, "method": method, **row},
+                            default=float) + "\n")
+
+
+def brief(method: str, row: dict) -> str:
+    if method == "reference":
+        return " ".join(f"{m} {row[m]['registered']} reg Acc@30 {row[m]['acc30']:.2f}"
+                        for m in ("incremental", "global")) + f" ({row['seconds']:.0f} s)"
+    extra = f" kept {row['kept']}" if "kept" in row else ""
+    return f"Acc@30 {row['acc30']:.2f}{extra} ({row['seconds']:.0f} s)"
+
+
+# ---------------------------------------------------------------- report
+
+
+def mean_se(values: list[float]) -> str:
+    v = np.asarray(values, float)
+    if len(v) < 2:
+        return f"{100 * v.mean():.0f}"
+    return f"{100 * v.mean():.0f} ± {100 * v.std(ddof=1) / math.sqrt(len(v)):.0f}"
+
+
+def report(files: list[Path]) -> None:
+    rows: dict = {}
+    for path in files:
+        for line in path.read_text().splitlines():
+            d = json.loads(line)
+            rows[(d["set"], d["n"], d["draw"], d["method"])] = d
+    cells = sorted({(s, n) for s, n, _, _ in rows}, key=lambda c: (c[0], c[1]))
+    print("Acc@30 (%, mean ± standard error over draws); registered / kept: mean cameras\n")
+    print("| set | N | draws | COLMAP inc | COLMAP global | learned | default | reg inc / glob"
+          " / kept | verdict |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    short, fewer, check = [], [], {"right": 0, "wrong": 0, "weak": 0}
+    for s, n in cells:
+        ds = sorted({d for s2, n2, d, _ in rows if (s2, n2) == (s, n)})
+        full = [d for d in ds if all((s, n, d, m) in rows for m in METHODS)]
+        if not full:
+            continue
+        ref = [rows[(s, n, d, "reference")] for d in full]
+        dft = [rows[(s, n, d, "default")] for d in full]
+        lrn = [rows[(s, n, d, "learned")] for d in full]
+        for lr in lrn:
+            for k in check:
+                check[k] += lr.get("check", {}).get(k, 0)
+        for d, r, f in zip(full, ref, dft, strict=True):
+            best = max(r["incremental"]["registered"], r["global"]["registered"])
+            if f["kept"] < best:
+                fewer.append(f"{s} N={n} {d}: kept {f['kept']} < {best}")
+        inc = [r["incremental"]["acc30"] for r in ref]
+        glob = [r["global"]["acc30"] for r in ref]
+        # per draw, the better COLMAP mapper among those registering >= 80 %
+        dense = [max((r[m]["acc30"] for m in ("incremental", "global")
+                      if r[m]["registered"] >= 0.8 * n), default=None) for r in ref]
+        a_def = np.mean([f["acc30"] for f in dft])
+        if sum(v is not None for v in dense) * 2 > len(dense):
+            floor = np.mean([v if v is not None else 0.0 for v in dense]) - 0.02
+            rule = "COLMAP"
+        else:
+            floor = np.mean([lr["acc30"] for lr in lrn]) - 0.05
+            rule = "learned"
+        verdict = ("ok" if a_def >= floor else "SHORT") + f" (vs {rule})"
+        if a_def < floor:
+            short.append(f"{s} N={n}: default {100 * a_def:.0f} < {100 * floor:.0f} ({rule})")
+        print(f"| {s} | {n} | {len(full)} | {mean_se(inc)} | {mean_se(glob)} | "
+              f"{mean_se([lr['acc30'] for lr in lrn])} | {mean_se([f['acc30'] for f in dft])}"
+              f" | {np.mean([r['incremental']['registered'] for r in ref]):.1f} / "
+              f"{np.mean([r['global']['registered'] for r in ref]):.1f} / "
+              f"{np.mean([f['kept'] for f in dft]):.1f} | {verdict} |")
+    print(f"\ndraws where the default keeps fewer cameras than the better COLMAP mapper "
+          f"registers: {len(fewer)}")
+    for line in fewer:
+        print("  " + line)
+    print(f"cells below the accuracy floor: {len(short)}")
+    for line in short:
+        print("  " + line)
+    print(f"learned check on weak cameras: {check['weak']} weak, right {check['right']}, "
+          f"wrong {check['wrong']}")
+
+
+# ---------------------------------------------------------------- renders
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("render", help="render the walk-around and turntable captures")
+    r.add_argument("out", type=Path)
+    r.add_argument("--views", type=int, default=50)
+    p = sub.add_parser("run", help="run the battery's cells")
+    p.add_argument("sets", nargs="+")
+    p.add_argument("--jsonl", type=Path, required=True)
+    p.add_argument("--ns", default="3,5,10,20")
+    p.add_argument("--draws", type=int, default=4, help="random draws besides uniform")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "relpose-battery")
+    q = sub.add_parser("report", help="the tables from --jsonl rows")
+    q.add_argument("files", type=Path, nargs="+")
+    args = ap.parse_args()
+    if args.cmd == "render":
+        from captures import render_all
+
+        render_all(args.out, args.views)
+    elif args.cmd == "run":
+        args.methods = [m for m in args.methods.split(",") if m]
+        args.cache.mkdir(parents=True, exist_ok=True)
+        run(args)
+    else:
+        report(args.files)
+
+
+if __name__ == "__main__":
+    main()
