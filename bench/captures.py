@@ -48,7 +48,8 @@ def _room(rng: np.random.Generator, z0: float):
     sections, radius, height = 192, 5.0, 6.0
     a = np.linspace(0, 2 * np.pi, sections + 1)  # the seam's column twice, so uv does not wrap
     ring = np.c_[radius * np.cos(a), radius * np.sin(a)]
-    pos = np.concatenate([np.c_[ring, np.full(len(a), z0)], np.c_[ring, np.full(len(a), z0 + height)]])
+    pos = np.concatenate([np.c_[ring, np.full(len(a), z0)],
+                          np.c_[ring, np.full(len(a), z0 + height)]])
     normals = -np.c_[np.cos(a), np.sin(a), np.zeros(len(a))]
     uv = np.concatenate([np.c_[a / (2 * np.pi), np.zeros(len(a))],
                          np.c_[a / (2 * np.pi), np.ones(len(a))]])

@@ -5,13 +5,15 @@
 Each folder is a photo set (images/ or images directly, optional masks/, cameras_gt.json). With
 --n, N evenly spaced photos of it are linked into a temporary folder (masks kept). Every row is
 a fresh process, timed from start to exit:
-- `relpose solve` with the default geometry (auto: pycolmap's reconstruction + learned model)
-  and with --geometry off (learned only);
-- COLMAP's pipeline on the same photos (pycolmap: SIFT extraction, exhaustive matching,
-  incremental mapping; whole images, one camera per image), `relpose_cli.eval.colmap_baseline`;
+- `relpose solve` with the default geometry (auto: pycolmap's reconstruction, the learned
+  model only where it leaves photos out) and with --geometry off (learned only; --modes);
+- the reference pipeline on the same photos, what people run (pycolmap 4.2 with its defaults
+  except SIFT on at most 1000 px: extraction, exhaustive matching, the incremental mapper;
+  whole images, one camera per image; `eval.colmap_baseline.run_colmap_mappers`);
 - the floor: `python -c "import torch"`.
 Ratios are to COLMAP and to the torch import of the same round, so machines of different speed
-compare; the load average is printed with each round.
+compare; the load average is printed with each round, and each process's peak resident memory
+(its own, from wait4).
 """
 
 from __future__ import annotations
@@ -30,22 +32,28 @@ import numpy as np
 COLMAP_SCRIPT = """
 import sys, tempfile
 from pathlib import Path
-from relpose_cli.eval.colmap_baseline import run_colmap
+from relpose_cli.eval.colmap_baseline import run_colmap_mappers
 folder = Path(sys.argv[1])
 names = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in ('.jpg', '.jpeg', '.png'))
 with tempfile.TemporaryDirectory() as tmp:
-    reg = run_colmap(folder, Path(tmp), names)
+    reg = run_colmap_mappers(folder, Path(tmp), names, 0, ("incremental",), 1000)["incremental"]
 print(f"registered {len(reg)} of {len(names)}")
 """
 
 
-def _timed(cmd: list[str]) -> tuple[float, str]:
-    t = time.perf_counter()
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    dt = time.perf_counter() - t
-    if res.returncode != 0:
-        raise SystemExit(f"failed ({res.returncode}): {' '.join(cmd)}\n{res.stderr[-2000:]}")
-    return dt, res.stdout
+def _timed(cmd: list[str]) -> tuple[float, str, float]:
+    """(wall seconds, stdout, peak resident GB of the process) of one run of cmd."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        t = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        dt = time.perf_counter() - t
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        if proc.returncode != 0:
+            raise SystemExit(f"failed ({proc.returncode}): {' '.join(cmd)}\n{err.read()[-2000:]}")
+        return dt, out.read(), usage.ru_maxrss / 2**20
 
 
 def _image_dir(folder: Path) -> Path:
@@ -83,13 +91,14 @@ def main() -> None:
     ap.add_argument("--n", default=None, help="comma-separated N: evenly spaced subsets")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--weights", default=None)
+    ap.add_argument("--modes", default="auto,off", help="--geometry modes of relpose solve")
     args = ap.parse_args()
     extra = ["--weights", args.weights] if args.weights else []
     ns = [int(v) for v in args.n.split(",")] if args.n else [None]
     py = sys.executable
     print("| set | N | what | wall s (median) | range s | ÷ COLMAP | ÷ import torch | "
-          "load | result |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "peak GB | load | result |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for folder in args.folders:
         for n in ns:
             with tempfile.TemporaryDirectory() as tmp:
@@ -97,7 +106,7 @@ def main() -> None:
                 data = _subset(folder, n, tmp_path / "set")
                 images = _image_dir(data)
                 count = len([p for p in images.iterdir() if p.is_file() or p.is_symlink()])
-                rows: dict[str, list[tuple[float, str]]] = {}
+                rows: dict[str, list[tuple[float, str, float]]] = {}
                 loads = []
                 for _ in range(args.runs):  # interleaved, so load drifts hit every row alike
                     loads.append(os.getloadavg()[0])
@@ -105,23 +114,25 @@ def main() -> None:
                         _timed([py, "-c", "import torch"]))
                     rows.setdefault("COLMAP pipeline", []).append(
                         _timed([py, "-c", COLMAP_SCRIPT, str(images)]))
-                    for geometry in ("auto", "off"):
+                    for geometry in args.modes.split(","):
                         out = tmp_path / "cams.json"
                         cmd = [py, "-m", "relpose_cli", "solve", str(data), "--out", str(out),
                                "--geometry", geometry, *extra]
                         rows.setdefault(f"relpose solve --geometry {geometry}", []).append(
                             _timed(cmd))
-                med = {k: statistics.median(t for t, _ in v) for k, v in rows.items()}
+                med = {k: statistics.median(t for t, _, _ in v) for k, v in rows.items()}
                 load = f"{min(loads):.1f}–{max(loads):.1f}"
                 for what, runs in rows.items():
-                    times = [t for t, _ in runs]
+                    times = [t for t, _, _ in runs]
+                    peak = max(m for _, _, m in runs)
                     last = runs[-1][1]
                     result = (last.strip().splitlines()[-1] if what == "COLMAP pipeline"
                               else _accuracy(last))
                     print(f"| {folder.name} | {count} | {what} | {med[what]:.2f} | "
                           f"{min(times):.2f}–{max(times):.2f} | "
                           f"{med[what] / med['COLMAP pipeline']:.2f} | "
-                          f"{med[what] / med['import torch']:.2f} | {load} | {result} |",
+                          f"{med[what] / med['import torch']:.2f} | {peak:.2f} | {load} | "
+                          f"{result} |",
                           flush=True)
 
 

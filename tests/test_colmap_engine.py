@@ -152,17 +152,17 @@ def test_masks_follow_the_turning_object_not_the_still_background(still_turntabl
     paths, masks, truth = still_turntable
     sizes = [(384, 384)] * len(paths)
     rec = reconstruct(paths, sizes, masks=masks)
-    assert len(rec.rotations) >= 6
-    # 2.5–2.6° in most runs, 4.0° once in a full CI run (COLMAP's threaded matching and RANSAC
+    assert len(rec.rotations) >= 5  # 5 of 8 with COLMAP's matching defaults, 6 before
+    # 2.3–2.6° in most runs, 4.0° once in a full CI run (COLMAP's threaded matching and RANSAC
     # are not repeatable); the room's answer would be off by up to 70°
     assert max(_relative_errors(rec.rotations, truth)) < 6.0
-    # without masks the still wall outvotes the object: what registers turns < 5° where the
-    # object turned up to 70° (or nothing registers, as with some seeds)
+    # without masks the still wall outvotes the object: what registers turns < 15° where the
+    # object turned up to 70° (14° with the global mapper's 8 cameras; or nothing registers)
     room = reconstruct(paths, sizes)
     keys = sorted(room.rotations)
     turned = [_angle(room.rotations[b] @ room.rotations[a].T) for a in keys for b in keys
               if a < b]
-    assert max(turned, default=0.0) < 10.0
+    assert max(turned, default=0.0) < 20.0
 
 
 def test_missing_pycolmap_is_one_warning_and_no_cameras(monkeypatch, caplog, tmp_path):
@@ -379,7 +379,6 @@ def _exif_model(model: str) -> bytes:
 def test_heic_photos_from_two_phones_get_a_camera_each(turntable, tmp_path, monkeypatch):
     """HEIC, which COLMAP cannot read, reaches it as copies; photos of two phones (EXIF model)
     get two cameras, and the views still register as accurately."""
-    import pycolmap
 
     from relpose_cli.data.images import camera_model, heif_available
 
@@ -392,16 +391,18 @@ def test_heic_photos_from_two_phones_get_a_camera_each(turntable, tmp_path, monk
                            exif=_exif_model("Apple iPhone" if k < 4 else "Google Pixel"))
     models = [camera_model(p) for p in photos]
     assert models == ["Apple iPhone"] * 4 + ["Google Pixel"] * 4
+    from relpose_cli.inference import colmap_engine
+
     seen = {}
-    real = pycolmap.match_exhaustive
+    real = colmap_engine.run_mapper
 
-    def spy(database, **kwargs):
+    def spy(pycolmap, database, *args):  # the first mapping runs on the shared cameras
         db = pycolmap.Database.open(database)
-        seen["cameras"] = {im.name: im.camera_id for im in db.read_all_images()}
+        seen.setdefault("cameras", {im.name: im.camera_id for im in db.read_all_images()})
         db.close()
-        return real(database, **kwargs)
+        return real(pycolmap, database, *args)
 
-    monkeypatch.setattr(pycolmap, "match_exhaustive", spy)
+    monkeypatch.setattr(colmap_engine, "run_mapper", spy)
     rec = reconstruct(photos, [(384, 384)] * 8, models=models)
     cams = seen["cameras"]
     assert len(set(cams.values())) == 2

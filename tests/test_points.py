@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from scenes import look_at, room_scene  # tests/scenes.py
 from typer.testing import CliRunner
 
 from relpose_cli.cli.app import app
@@ -35,40 +36,6 @@ from relpose_cli.inference.sparse_model import (
 SIZE, FOCAL, DIST = 384, 400.0, 2.6
 
 
-def _look_at(centre: np.ndarray) -> np.ndarray:
-    from relpose_cli.synthetic.viewpoints import look_at_np
-
-    return look_at_np(centre, np.array([0.0, 0.0, 1.0]))
-
-
-def _scene():
-    """A textured box (the object, at the origin) in a textured cylindrical room with a floor."""
-    import trimesh
-
-    from relpose_cli.synthetic.render import MODE_TRIPLANAR, Part, RenderObject
-    from relpose_cli.synthetic.textures import tex_label
-
-    rng = np.random.default_rng(0)
-
-    def tiles(n: int) -> np.ndarray:
-        return np.concatenate([np.concatenate([tex_label(rng, 96) for _ in range(n)], 1)
-                               for _ in range(n)], 0)
-
-    def part(mesh, texture, scale):
-        return Part(np.asarray(mesh.vertices, np.float32),
-                    np.asarray(mesh.vertex_normals, np.float32),
-                    np.asarray(mesh.faces, np.int32), mode=MODE_TRIPLANAR, base_color=(1, 1, 1),
-                    texture=texture, tex_scale=(scale, scale), specular=0.05)
-
-    box = trimesh.creation.box((0.9, 0.7, 1.1))
-    room = trimesh.creation.cylinder(radius=4.5, height=5.0, sections=64)
-    room.vertices[:, 2] += 1.2
-    floor = trimesh.creation.box((9, 9, 0.1), transform=trimesh.transformations.
-                                 translation_matrix([0, 0, -0.6]))
-    return RenderObject([part(box, tiles(3), 1.0), part(room, tiles(6), 0.2),
-                         part(floor, tiles(6), 0.2)], "room")
-
-
 @pytest.fixture(scope="module")
 def walk_around(tmp_path_factory):
     """Eight 384-px views walking around the box, 12° apart -> (folder, names, truth R, t)."""
@@ -76,7 +43,7 @@ def walk_around(tmp_path_factory):
         from relpose_cli.synthetic.render import Camera, Lights, get_renderer
 
         renderer = get_renderer()
-        scene = _scene()
+        scene = room_scene()
     except Exception as e:  # noqa: BLE001 - no headless GL here
         pytest.skip(f"cannot render: {e}")
     folder = tmp_path_factory.mktemp("walk")
@@ -85,7 +52,7 @@ def walk_around(tmp_path_factory):
         az, el = math.radians(12 * k), math.radians(20)
         C = DIST * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
                              math.sin(el)])
-        R = _look_at(C)
+        R = look_at(C)
         t = -R @ C
         cam = Camera(R, t, FOCAL, FOCAL, SIZE / 2, SIZE / 2, SIZE, SIZE)
         rgb, _ = renderer.render(scene, cam, Lights(np.array([[0.3, 0.2, 0.93]]), np.ones((1, 3)),
@@ -222,7 +189,7 @@ def test_triangulation_of_a_synthetic_track_is_exact_and_drops_outliers():
     rng = np.random.default_rng(2)
     X = rng.uniform(-0.5, 0.5, size=(40, 3))
     names = ["a.png", "b.png", "c.png"]
-    R = np.stack([_look_at(np.array([2.0 * math.cos(a), 2.0 * math.sin(a), 0.5]))
+    R = np.stack([look_at(np.array([2.0 * math.cos(a), 2.0 * math.sin(a), 0.5]))
                   for a in (0.0, 0.3, 0.6)])
     centres = np.stack([[2.0 * math.cos(a), 2.0 * math.sin(a), 0.5] for a in (0.0, 0.3, 0.6)])
     t = -np.einsum("kij,kj->ki", R, centres)

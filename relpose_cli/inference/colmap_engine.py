@@ -33,6 +33,7 @@ from relpose_cli.data.images import MASK_THRESHOLD
 from relpose_cli.inference.colmap_images import (
     camera_groups,
     camera_mode,
+    copy_matched,
     scale_focal,
     stage_images,
 )
@@ -134,11 +135,12 @@ def _largest(maps: dict, index: dict[str, int], edges: Sequence[tuple[int, int, 
 
 def choose(results: dict[str, tuple[Reconstruction, object | None]]
            ) -> tuple[Reconstruction, object | None]:
-    """The mapper result to keep: the one registering more images, the incremental mapper on a
-    tie (on 50 frames of a figurine video both registered 49, the global one right on 0.54 of
-    the pairs, the incremental one on all). `counts` records what each registered."""
+    """The mapper result to keep: the one registering more images; on a tie the shared camera
+    before a camera per image and the incremental mapper before the global one (on 50 frames
+    of a figurine video both registered 49, the global one right on 0.54 of the pairs, the
+    incremental one on all). `counts` records what each registered."""
     counts = {m: len(r.rotations) for m, (r, _) in results.items()}
-    mapper = max(results, key=lambda m: (counts[m], m == "incremental"))
+    mapper = max(results, key=lambda m: (counts[m], "/" not in m, m.startswith("incremental")))
     best, model = results[mapper]
     best.counts = counts
     return best, model
@@ -307,22 +309,29 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             w, h = staged.sizes[0]
             f = focal / ((staged.scales[0][0] + staged.scales[0][1]) / 2)
             reader.camera_params = f"{f},{w / 2},{h / 2},0"
-        db = tmp_path / "database.db"
+        apart = tmp_path / "database.db"  # a camera per image: COLMAP's own
+        db = apart
         calibration = Calibration()
         try:
-            mode = camera_mode(pycolmap, groups)
+            per_image = pycolmap.CameraMode.PER_IMAGE
             # images get their database ids here, in `names` order: the extractor's threads
             # would number them as they finish, and the mappers' results depend on the ids
-            pycolmap.Database.open(db).close()
-            pycolmap.import_images(db, images, camera_mode=mode, image_names=names,
+            pycolmap.Database.open(apart).close()
+            pycolmap.import_images(apart, images, camera_mode=per_image, image_names=names,
                                    options=reader)
-            pycolmap.extract_features(db, images, image_names=names, camera_mode=mode,
+            pycolmap.extract_features(apart, images, image_names=names, camera_mode=per_image,
                                       reader_options=reader, extraction_options=extraction,
                                       device=pycolmap.Device.cpu)
             verification = pycolmap.TwoViewGeometryOptions()
             verification.ransac.random_seed = seed  # its default (-1) draws a new seed per run
-            pycolmap.match_exhaustive(db, verification_options=verification,
+            # matched and verified with a camera per image, as COLMAP's defaults do: with one
+            # shared camera fewer pairs verified (5 of 10 against 9 on a 5-view walk-around)
+            pycolmap.match_exhaustive(apart, verification_options=verification,
                                       device=pycolmap.Device.cpu)
+            if len(set(groups)) < len(groups):  # the photos' shared cameras, for mapping
+                db = tmp_path / "shared.db"
+                copy_matched(pycolmap, apart, db, images, names, reader,
+                             camera_mode(pycolmap, groups))
             if focal is None and shared:
                 calibration = calibrate(pycolmap, db, seed=seed)
             index = {n: k for k, n in enumerate(names)}
@@ -330,14 +339,21 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             # the same count as focal_calibration.count_verified_edges, from the edges in hand
             verified = sum(inliers >= MIN_INLIERS for _, _, inliers in edges)
             results = {}
-            for m in (MAPPERS if mapper == "auto" else (mapper,)):
-                (out / m).mkdir()
+            runs = [(m, db) for m in (MAPPERS if mapper == "auto" else (mapper,))]
+            while runs:
+                m, database = runs.pop(0)
+                label = m if database == db else f"{m}/per-image"
+                (out / label).mkdir(parents=True)
                 try:
-                    maps = run_mapper(pycolmap, db, images, out / m, m, seed)
+                    maps = run_mapper(pycolmap, database, images, out / label, m, seed)
                 except Exception as e:  # noqa: BLE001 - the other mapper may still work
-                    logger.info("COLMAP's %s mapper failed (%s)", m, e)
+                    logger.info("COLMAP's %s mapper failed (%s)", label, e)
                     maps = {}
-                results[m] = _largest(maps, index, edges, m, staged.scales)
+                results[label] = _largest(maps, index, edges, label, staged.scales)
+                if not runs and db != apart and database == db and max(
+                        len(r.rotations) for r, _ in results.values()) < len(paths):
+                    # a shared camera left photos out: COLMAP's own camera per image may not
+                    runs = [(m2, apart) for m2 in (MAPPERS if mapper == "auto" else (mapper,))]
             best, model = choose(results)
             if model is not None and KEEP_MODEL:
                 try:

@@ -128,3 +128,28 @@ def scale_focal(focal: float | None, scale: tuple[float, float]) -> float | None
     if focal is None or not math.isfinite(focal):
         return focal
     return float(focal) * (scale[0] + scale[1]) / 2
+
+
+def copy_matched(pycolmap, database: Path, target: Path, images: Path, names: Sequence[str],
+                 reader, mode) -> None:
+    """target: a copy of the matched `database` (keypoints, descriptors, matches, two-view
+    geometries) with the cameras of COLMAP's camera `mode` (`camera_mode`). Images are
+    imported in `names` order, so their ids, and with them the pairs, are the same."""
+    pycolmap.Database.open(target).close()
+    pycolmap.import_images(target, images, camera_mode=mode, image_names=list(names),
+                           options=reader)
+    src, out = pycolmap.Database.open(database), pycolmap.Database.open(target)
+    try:
+        ids = {im.name: im.image_id for im in out.read_all_images()}
+        for im in src.read_all_images():
+            if ids[im.name] != im.image_id:
+                raise RuntimeError("image ids differ between the two databases")
+            out.write_keypoints(im.image_id, src.read_keypoints(im.image_id))
+            out.write_descriptors(im.image_id, src.read_descriptors(im.image_id))
+        for pair_id, matches in zip(*src.read_all_matches(), strict=True):
+            out.write_matches(*pycolmap.pair_id_to_image_pair(pair_id), matches)
+        for pair_id, geometry in zip(*src.read_two_view_geometries(), strict=True):
+            out.write_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), geometry)
+    finally:
+        src.close()
+        out.close()

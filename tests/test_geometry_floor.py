@@ -1,0 +1,125 @@
+"""COLMAP's own pipeline as the floor of `relpose solve`: where its defaults register every
+view of a walk-around, the default solve keeps every view from the geometry; both mappers
+run on one matched database; without pycolmap or with a failed reconstruction the solve is
+the learned model's, with one warning line."""
+
+from __future__ import annotations
+
+import builtins
+import logging
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from scenes import look_at, room_scene  # tests/scenes.py
+
+from relpose_cli import api
+from relpose_cli.eval.colmap_baseline import run_colmap_mappers
+from relpose_cli.inference import colmap_engine
+
+W, H, FOCAL, DIST = 540, 960, 768.0, 2.6  # a phone held upright
+
+
+@pytest.fixture(scope="module")
+def walk_540x960(tmp_path_factory) -> tuple[Path, list[np.ndarray]]:
+    """Six 540x960 views walking around the box in its room, 10° apart -> (folder, truth R)."""
+    try:
+        from relpose_cli.synthetic.render import Camera, Lights, get_renderer
+
+        renderer = get_renderer()
+        scene = room_scene()
+    except Exception as e:  # noqa: BLE001 - no headless GL here
+        pytest.skip(f"cannot render: {e}")
+    folder = tmp_path_factory.mktemp("walk540")
+    (folder / "images").mkdir()
+    Rs = []
+    for k in range(6):
+        az, el = math.radians(10 * k), math.radians(20 + 2 * k)
+        C = DIST * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
+                             math.sin(el)])
+        R = look_at(C)
+        cam = Camera(R, -R @ C, FOCAL, FOCAL, W / 2, H / 2, W, H)
+        rgb, _ = renderer.render(scene, cam, Lights(np.array([[0.3, 0.2, 0.93]]),
+                                                    np.ones((1, 3)), np.full(3, 0.45)))
+        Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8)).save(
+            folder / "images" / f"view_{k}.png")
+        Rs.append(R)
+    return folder, Rs
+
+
+def _max_error(R: np.ndarray, truth: list[np.ndarray]) -> float:
+    worst = 0.0
+    for a in range(len(truth)):
+        for b in range(a + 1, len(truth)):
+            M = (R[b] @ R[a].T).T @ (truth[b] @ truth[a].T)
+            worst = max(worst, math.degrees(math.acos(np.clip((np.trace(M) - 1) / 2, -1, 1))))
+    return worst
+
+
+def test_where_colmaps_defaults_register_every_view_the_solve_keeps_every_view(walk_540x960):
+    pytest.importorskip("pycolmap")
+    folder, truth = walk_540x960
+    names = sorted(p.name for p in (folder / "images").iterdir())
+    with tempfile.TemporaryDirectory() as tmp:
+        reference = run_colmap_mappers(folder / "images", Path(tmp), names, 0,
+                                       max_image_size=1000)
+    assert max(len(r) for r in reference.values()) == len(names)
+    sol = api.solve(folder)
+    assert [f["source"] for f in sol.fields] == ["reconstruction"] * len(names)
+    assert _max_error(sol.cameras.R, truth) < 2.0
+    assert sol.cameras.meta["model"] is None  # every camera placed: no model loaded
+
+
+def test_both_mappers_run_on_one_matched_database(walk_540x960, monkeypatch):
+    pytest.importorskip("pycolmap")
+    folder, _ = walk_540x960
+    seen = []
+    real = colmap_engine.run_mapper
+
+    def spy(pycolmap, database, images, out, mapper, seed):
+        seen.append((mapper, Path(database), Path(database).stat().st_size))
+        return real(pycolmap, database, images, out, mapper, seed)
+
+    monkeypatch.setattr(colmap_engine, "run_mapper", spy)
+    paths = sorted((folder / "images").iterdir())
+    rec = colmap_engine.reconstruct(paths, [(W, H)] * len(paths))
+    assert sorted(m for m, _, _ in seen) == ["global", "incremental"]
+    assert len({db for _, db, _ in seen}) == 1  # one extraction and matching for both
+    assert set(rec.counts) == {"global", "incremental"}
+    assert rec.mapper == max(rec.counts, key=lambda m: (rec.counts[m], m == "incremental"))
+
+
+def _learned_only_with_one_warning(folder: Path, caplog) -> None:
+    with caplog.at_level(logging.WARNING, logger="relpose"):
+        sol = api.solve(folder)
+    assert {f["source"] for f in sol.fields} == {"learned"}
+    assert sol.cameras.meta["solver"]["colmap_used"] is False
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 1, warnings
+
+
+def test_without_pycolmap_the_solve_is_learned_with_one_warning(walk_540x960, monkeypatch,
+                                                                caplog):
+    real_import = builtins.__import__
+
+    def no_pycolmap(name, *args, **kwargs):
+        if name == "pycolmap":
+            raise ImportError("no pycolmap")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_pycolmap)
+    _learned_only_with_one_warning(walk_540x960[0], caplog)
+
+
+def test_a_failed_reconstruction_gives_the_learned_solve_with_one_warning(walk_540x960,
+                                                                         monkeypatch, caplog):
+    pycolmap = pytest.importorskip("pycolmap")
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk I/O error")
+
+    monkeypatch.setattr(pycolmap, "extract_features", broken)
+    _learned_only_with_one_warning(walk_540x960[0], caplog)
