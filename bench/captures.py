@@ -20,15 +20,16 @@ import math
 from pathlib import Path
 
 import numpy as np
+from common import CONVENTION  # noqa: E402
 from PIL import Image
 
-CONVENTION = "opencv world-to-camera: x_cam = R @ X_world + t"
-# name: (kind, width, height, held-out mesh index)
+# name: (kind, width, height, held-out mesh index, views: None for --views)
 CAPTURES = {
-    "walk540-a": ("walk", 540, 960, 0),
-    "walk540-b": ("walk", 540, 960, 8),
-    "walk1000-c": ("walk", 1000, 750, 16),
-    "turntable540-d": ("turntable", 540, 960, 24),
+    "walk540-a": ("walk", 540, 960, 0, None),
+    "walk540-b": ("walk", 540, 960, 8, None),
+    "walk1000-c": ("walk", 1000, 750, 16, None),
+    "turntable540-d": ("turntable", 540, 960, 24, None),
+    "walk540-e": ("walk", 540, 960, 32, 100),  # 100 photos: solve_end_to_end's memory
 }
 
 
@@ -121,6 +122,6 @@ def render_all(root: Path, views: int) -> None:
     import torch
 
     torch.set_num_threads(1)
-    for name, (kind, w, h, index) in CAPTURES.items():
+    for name, (kind, w, h, index, count) in CAPTURES.items():
         if not (root / name / "cameras_gt.json").is_file():
-            render_capture(root / name, kind, w, h, index, views)
+            render_capture(root / name, kind, w, h, index, count or views)

@@ -123,3 +123,22 @@ def test_a_failed_reconstruction_gives_the_learned_solve_with_one_warning(walk_5
 
     monkeypatch.setattr(pycolmap, "extract_features", broken)
     _learned_only_with_one_warning(walk_540x960[0], caplog)
+
+
+def test_choose_keeps_the_most_registered_then_shared_then_incremental():
+    from relpose_cli.inference.colmap_engine import Reconstruction, choose
+
+    def rec(n: int, label: str) -> tuple[Reconstruction, None]:
+        return Reconstruction({k: np.eye(3) for k in range(n)}, mapper=label), None
+
+    def kept(counts: dict[str, int]) -> str:
+        best, _ = choose({m: rec(n, m) for m, n in counts.items()})
+        assert best.counts == counts
+        return best.mapper
+
+    assert kept({"incremental": 4, "global": 5}) == "global"
+    assert kept({"incremental": 5, "global": 5}) == "incremental"
+    assert kept({"incremental": 3, "global": 3, "incremental/per-image": 3,
+                 "global/per-image": 4}) == "global/per-image"
+    assert kept({"incremental": 2, "global": 4, "incremental/per-image": 4,
+                 "global/per-image": 4}) == "global"

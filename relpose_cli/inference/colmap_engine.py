@@ -133,6 +133,29 @@ def _largest(maps: dict, index: dict[str, int], edges: Sequence[tuple[int, int, 
     return best, model
 
 
+def _map(pycolmap, shared: Path, apart: Path, images: Path, out: Path, index: dict[str, int],
+         edges: Sequence[tuple[int, int, int]], scales: Sequence[tuple[float, float]],
+         seed: int) -> dict[str, tuple[Reconstruction, object | None]]:
+    """{label: (`Reconstruction`, pycolmap model)} of both MAPPERS on the `shared` cameras'
+    database and, where they leave photos out and the photos share cameras, of both again on
+    `apart`, the same matches with COLMAP's own camera per image ("incremental/per-image")."""
+    results: dict[str, tuple[Reconstruction, object | None]] = {}
+    for database, suffix in ((shared, ""), (apart, "/per-image")):
+        if suffix and (database == shared or max(
+                len(r.rotations) for r, _ in results.values()) == len(index)):
+            break
+        for mapper in MAPPERS:
+            label = mapper + suffix
+            (out / label).mkdir(parents=True)
+            try:
+                maps = run_mapper(pycolmap, database, images, out / label, mapper, seed)
+            except Exception as e:  # noqa: BLE001 - the other mapper may still work
+                logger.info("COLMAP's %s mapper failed (%s)", label, e)
+                maps = {}
+            results[label] = _largest(maps, index, edges, label, scales)
+    return results
+
+
 def choose(results: dict[str, tuple[Reconstruction, object | None]]
            ) -> tuple[Reconstruction, object | None]:
     """The mapper result to keep: the one registering more images; on a tie the shared camera
@@ -245,7 +268,6 @@ def reconstruct(
     sizes: Sequence[tuple[int, int]],
     boxes: Sequence | None = None,
     orientations: Sequence[int] | None = None,
-    mapper: str = "auto",
     seed: int = 0,
     masks: Sequence | None = None,
     mask_margin: float = MASK_MARGIN,
@@ -264,10 +286,7 @@ def reconstruct(
     without it the focal is self-calibrated from the view graph (`focal_calibration`) before
     mapping, and the mapper refines it either way. models: each photo's EXIF "Make Model"
     (`PhotoSet.camera_models`): one camera per (size, model), `colmap_images.camera_groups`.
-    mapper: "auto" runs both MAPPERS on the matched database and keeps one (`choose`), or
-    the one named."""
-    if mapper != "auto" and mapper not in MAPPERS:
-        raise ValueError(f"unknown mapper {mapper!r}")
+    Both MAPPERS run on the matched database (`choose` keeps one)."""
     try:
         import pycolmap
     except ImportError:
@@ -276,13 +295,13 @@ def reconstruct(
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # COLMAP logs every step: keep its lines off the terminal
     try:
-        return _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper, seed, masks,
+        return _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed, masks,
                             mask_margin, focal, models)
     finally:
         pycolmap.logging.minloglevel = level
 
 
-def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed: int,
+def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
                  masks=None, mask_margin: float = MASK_MARGIN,
                  focal: float | None = None, models=None) -> Reconstruction:
     from relpose_cli.inference.focal_calibration import MIN_INLIERS, Calibration, calibrate
@@ -338,22 +357,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, mapper: str, seed:
             edges = _general_edges(pycolmap, db, index)
             # the same count as focal_calibration.count_verified_edges, from the edges in hand
             verified = sum(inliers >= MIN_INLIERS for _, _, inliers in edges)
-            results = {}
-            runs = [(m, db) for m in (MAPPERS if mapper == "auto" else (mapper,))]
-            while runs:
-                m, database = runs.pop(0)
-                label = m if database == db else f"{m}/per-image"
-                (out / label).mkdir(parents=True)
-                try:
-                    maps = run_mapper(pycolmap, database, images, out / label, m, seed)
-                except Exception as e:  # noqa: BLE001 - the other mapper may still work
-                    logger.info("COLMAP's %s mapper failed (%s)", label, e)
-                    maps = {}
-                results[label] = _largest(maps, index, edges, label, staged.scales)
-                if not runs and db != apart and database == db and max(
-                        len(r.rotations) for r, _ in results.values()) < len(paths):
-                    # a shared camera left photos out: COLMAP's own camera per image may not
-                    runs = [(m2, apart) for m2 in (MAPPERS if mapper == "auto" else (mapper,))]
+            results = _map(pycolmap, db, apart, images, out, index, edges, staged.scales, seed)
             best, model = choose(results)
             if model is not None and KEEP_MODEL:
                 try:
