@@ -323,6 +323,7 @@ def report(files: list[Path]) -> None:
           " / kept | verdict |")
     print("|---|---|---|---|---|---|---|---|---|")
     short, fewer, check = [], [], {"right": 0, "wrong": 0, "weak": 0}
+    by_n: dict[int, list[float]] = {}  # default - the better COLMAP mapper, per cell
     for s, n in cells:
         ds = sorted({d for s2, n2, d, _ in rows if (s2, n2) == (s, n)})
         full = [d for d in ds if all((s, n, d, m) in rows for m in METHODS)]
@@ -344,6 +345,7 @@ def report(files: list[Path]) -> None:
         dense = [max((r[m]["acc30"] for m in ("incremental", "global")
                       if r[m]["registered"] >= 0.8 * n), default=None) for r in ref]
         a_def = np.mean([f["acc30"] for f in dft])
+        by_n.setdefault(n, []).append(a_def - max(np.mean(inc), np.mean(glob)))
         if sum(v is not None for v in dense) * 2 > len(dense):
             floor = np.mean([v if v is not None else 0.0 for v in dense]) - 0.02
             rule = "COLMAP"
@@ -367,6 +369,14 @@ def report(files: list[Path]) -> None:
         print("  " + line)
     print(f"learned check on weak cameras: {check['weak']} weak, right {check['right']}, "
           f"wrong {check['wrong']}")
+    print("\nthe default against the better COLMAP mapper, cells by N (mean Acc@30 more than 2 "
+          "points above / within 2 / below):\n")
+    print("| N | cells | beats | ties | loses |")
+    print("|---|---|---|---|---|")
+    for n, gaps in sorted(by_n.items()):
+        g = np.asarray(gaps)
+        print(f"| {n} | {len(g)} | {int((g > 0.02).sum())} | {int((abs(g) <= 0.02).sum())} | "
+              f"{int((g < -0.02).sum())} |")
 
 
 # ---------------------------------------------------------------- renders

@@ -6,17 +6,15 @@
     api.export(solution.cameras, "colmap", "sparse/0")
     dist = api.pairwise("photos/a.jpg", "photos/b.jpg")  # P(R_2_from_1 | I1, I2)
 
-`relpose solve` starts the photos' reconstruction before it imports torch, so this module
-imports torch only inside the functions that need it.
+`relpose solve` imports torch only where the photos' reconstruction leaves photos to the
+learned model, so this module imports it only inside the functions that need it.
 """
 
 from __future__ import annotations
 
-import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
@@ -25,9 +23,7 @@ from relpose_cli.geometry.cameras import Cameras
 from relpose_cli.inference.options import SolveOptions
 from relpose_cli.progress import progress as make_progress
 
-GEOMETRY_CROP = 32  # crop size under --geometry only (no network looks at the crops)
 EXPORTS = ("json", "colmap", "ply", "nerfstudio", "plot", "html")
-T = TypeVar("T")
 
 
 @dataclass
@@ -93,50 +89,27 @@ def solve(
 def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar) -> Solution:
     prior, focal_source = known_focal(photo_set, focal)
     recon = None
-    # torch is imported only once the photos' geometry runs beside it (`_Beside`)
-    colmap_job = (_Beside(lambda: _reconstruction(photo_set, prior, opts.seed, bar))
-                  if old is None and opts.geometry != "off" else None)
-    import torch
-
-    from relpose_cli.data.folder import load_crops
-    from relpose_cli.data.images import to_tensor
-    from relpose_cli.inference.pipeline import (
-        colmap_hybrid_rotations,
-        colmap_only_rotations,
-        estimate_rotations,
-        register_rotations,
-    )
-    from relpose_cli.model.weights import load_model, model_id
-
-    if colmap_job is not None:
-        recon = colmap_job.result()
-    # the model is loaded only where the geometry leaves a photo without a camera
+    if old is None and opts.geometry != "off":
+        recon = _reconstruction(photo_set, prior, opts.seed, bar)
     complete = recon is not None and all(k in recon.rotations for k in range(len(photo_set)))
-    model = (load_model(weights) if opts.geometry == "off" or old is not None
-             or (opts.geometry == "auto" and not complete) else None)
-    crops = load_crops(photo_set, model.image_size if model is not None else GEOMETRY_CROP)
-    images = to_tensor([c.image for c in crops])
     if recon is not None and (opts.geometry == "only" or complete):
-        res = colmap_only_rotations(recon, len(photo_set), opts.geometry)
-    elif recon is not None:
-        res = colmap_hybrid_rotations(model, images, recon, opts, progress=bar)
-    elif old is None:
-        res = estimate_rotations(model, images, opts, progress=bar)
+        # the geometry placed every photo (or was asked for alone): no model, no torch
+        from relpose_cli.inference.geometry_only import colmap_only_rotations
+
+        model, res = None, colmap_only_rotations(recon, len(photo_set), opts.geometry)
     else:
-        index = {n: k for k, n in enumerate(photo_set.names)}
-        missing = [n for n in old.names if n not in index]
-        if missing:
-            raise RelposeError(f"the cameras to keep include {missing[0]}, which is not in "
-                               f"{photo_set.root}")
-        fixed = {index[n]: torch.as_tensor(old.R[k]) for k, n in enumerate(old.names)}
-        res = register_rotations(model, images, fixed, opts, progress=bar)
-        res.settings["geometry"] = "off"  # registration uses the learned energies only
+        model, res = _learned(photo_set, opts, weights, recon, old, bar)
     focal_px, focal_source = final_focal(photo_set, recon, prior, focal_source)
     res.settings["focal_source"] = focal_source
-    meta = {"model": model_id(model) if model is not None else None, "solver": res.settings}
+    meta = {"model": None, "solver": res.settings}
+    if model is not None:
+        from relpose_cli.model.weights import model_id
+
+        meta["model"] = model_id(model)
     cams = Cameras.object_facing(
-        photo_set.names, res.rotations, [c.width for c in crops], [c.height for c in crops],
-        distance=distance, focal=focal_px, confidence=res.confidence, meta=meta,
+        photo_set.names, res.rotations, [w for w, _ in photo_set.sizes],
+        [h for _, h in photo_set.sizes], distance=distance, focal=focal_px,
+        confidence=res.confidence, meta=meta,
     )
     if old is not None:  # old cameras keep everything they had, not only their rotations
         pos = {n: k for k, n in enumerate(old.names)}
@@ -154,6 +127,38 @@ def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar) ->
                                                             photo_set.camera_models))
     return Solution(cams, photo_set, focal_source, gt_accuracy(photo_set, cams.R), recon,
                     fields)
+
+
+def _learned(photo_set, opts: SolveOptions, weights, recon, old, bar):
+    """(model, SolveResult) of the learned energies: placing the photos the reconstruction
+    `recon` left out, the whole solve (no reconstruction), or adding photos to the `old`
+    cameras kept fixed."""
+    import torch
+
+    from relpose_cli.data.folder import load_crops
+    from relpose_cli.data.images import to_tensor
+    from relpose_cli.inference.pipeline import (
+        colmap_hybrid_rotations,
+        estimate_rotations,
+        register_rotations,
+    )
+    from relpose_cli.model.weights import load_model
+
+    model = load_model(weights)
+    images = to_tensor([c.image for c in load_crops(photo_set, model.image_size)])
+    if recon is not None:
+        return model, colmap_hybrid_rotations(model, images, recon, opts, progress=bar)
+    if old is None:
+        return model, estimate_rotations(model, images, opts, progress=bar)
+    index = {n: k for k, n in enumerate(photo_set.names)}
+    missing = [n for n in old.names if n not in index]
+    if missing:
+        raise RelposeError(f"the cameras to keep include {missing[0]}, which is not in "
+                           f"{photo_set.root}")
+    fixed = {index[n]: torch.as_tensor(old.R[k]) for k, n in enumerate(old.names)}
+    res = register_rotations(model, images, fixed, opts, progress=bar)
+    res.settings["geometry"] = "off"  # registration uses the learned energies only
+    return model, res
 
 
 @dataclass
@@ -334,7 +339,7 @@ def final_focal(photo_set, recon, prior: np.ndarray | None, source: str
     plausible (refined by the mapper when it registered enough images, else the view graph's
     self-calibration, else the bundle adjustment of the calibration's check mapper, which
     builds a model where the main mapper may not), else None (the default field of view)."""
-    from relpose_cli.inference.pipeline import MIN_REGISTERED
+    from relpose_cli.inference.colmap_engine import MIN_REGISTERED
 
     if prior is not None or recon is None:
         return prior, source
@@ -352,16 +357,21 @@ def final_focal(photo_set, recon, prior: np.ndarray | None, source: str
 
 
 def gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
-    """Acc@15/30 over all ordered pairs of the images that have ground truth (≥ 2), else None."""
-    from relpose_cli.inference.pipeline import pairwise_accuracy
-
+    """Acc@15/30 over all ordered pairs of the images that have ground truth (≥ 2), else None
+    (numpy, so a solve the geometry placed alone never imports torch)."""
     if not photo_set.gt:
         return None
     keep = [k for k, n in enumerate(photo_set.names) if n in photo_set.gt]
     if len(keep) < 2:
         return None
     R_gt = np.stack([photo_set.gt[photo_set.names[k]].R for k in keep])
-    return pairwise_accuracy(R[keep], R_gt)
+    Rp = np.asarray(R, np.float64)[keep]
+    i, j = (a.ravel() for a in np.meshgrid(range(len(keep)), range(len(keep)), indexing="ij"))
+    i, j = i[i != j], j[i != j]
+    M = np.swapaxes(Rp[j] @ np.swapaxes(Rp[i], 1, 2), 1, 2) @ (R_gt[j] @ np.swapaxes(R_gt[i], 1, 2))
+    cos = np.clip((np.trace(M, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    errors = np.degrees(np.arccos(cos))
+    return {t: float(np.mean(errors < t)) for t in (15.0, 30.0)}  # strictly, as metrics.accuracy
 
 
 def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar):
@@ -379,27 +389,3 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar):
                         seed=seed, masks=masks, focal=start, models=photo_set.camera_models)
     bar.update(task, total=1, completed=1)
     return recon
-
-
-class _Beside:
-    """`work()` started in a daemon thread now, its value (or its exception) at `result()`.
-    OpenCV and pycolmap release the GIL, so the reconstruction shares the cores with the torch
-    import, the model and its pairwise table, which run meanwhile in the caller's thread."""
-
-    def __init__(self, work: Callable[[], T]) -> None:
-        self._done: dict[str, object] = {}
-
-        def run() -> None:
-            try:
-                self._done["value"] = work()
-            except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
-                self._done["error"] = e
-
-        self._thread = threading.Thread(target=run, name="colmap", daemon=True)
-        self._thread.start()
-
-    def result(self):
-        self._thread.join()
-        if "error" in self._done:
-            raise self._done["error"]  # type: ignore[misc]
-        return self._done["value"]

@@ -8,6 +8,8 @@ from __future__ import annotations
 import builtins
 import logging
 import math
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -71,6 +73,16 @@ def test_where_colmaps_defaults_register_every_view_the_solve_keeps_every_view(w
     assert [f["source"] for f in sol.fields] == ["reconstruction"] * len(names)
     assert _max_error(sol.cameras.R, truth) < 2.0
     assert sol.cameras.meta["model"] is None  # every camera placed: no model loaded
+
+
+def test_where_the_geometry_places_every_photo_torch_is_never_imported(walk_540x960):
+    pytest.importorskip("pycolmap")
+    code = ("import sys\nfrom relpose_cli import api\n"
+            f"sol = api.solve({str(walk_540x960[0])!r})\n"
+            "print(sol.cameras.meta['solver']['geometry'], 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.split()[-2:] == ["auto", "False"]
 
 
 def test_both_mappers_run_on_one_matched_database(walk_540x960, monkeypatch):

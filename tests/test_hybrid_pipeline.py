@@ -17,13 +17,13 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from relpose_cli.cli.app import app
-from relpose_cli.errors import RelposeError
 from relpose_cli.eval.metrics import relative_rotation_errors
 from relpose_cli.export.json_io import read_cameras
 from relpose_cli.geometry.rotations import random_rotations
 from relpose_cli.inference import colmap_engine
 from relpose_cli.inference import pipeline as pl
 from relpose_cli.inference.colmap_engine import Reconstruction
+from relpose_cli.inference.geometry_only import colmap_only_rotations
 from relpose_cli.inference.options import SolveOptions
 
 runner = CliRunner()
@@ -143,12 +143,12 @@ def test_hybrid_with_every_image_registered_is_colmaps_cameras_without_a_learned
 def test_geometry_only_gauges_on_the_first_registered_camera(caplog):
     recon = Reconstruction({1: TRUTH[1], 3: TRUTH[3]}, None)
     with caplog.at_level("WARNING", logger="relpose"):
-        res = pl.colmap_only_rotations(recon, 4)
-    R = res.rotations.numpy()
+        res = colmap_only_rotations(recon, 4)
+    R = res.rotations
     assert np.allclose(R[1], np.eye(3)) and np.allclose(R[3], TRUTH[3] @ TRUTH[1].T)
     assert np.allclose(R[0], np.eye(3)) and np.allclose(R[2], np.eye(3))
     assert res.confidence.tolist() == [0.0, 1.0, 0.0, 1.0]
-    assert res.table is None and res.settings["colmap_registered"] == 2
+    assert res.settings["colmap_registered"] == 2
     assert "registered 2 of 4 images" in caplog.text
 
 
@@ -318,26 +318,9 @@ def test_load_models_skips_the_network_for_geometry_only(monkeypatch):
     assert eval_cmd._load_models(("hybrid",), None, None) == ("net", None)
 
 
-def test_reconstruction_beside_the_model_returns_its_value_and_reraises_its_error():
-    import threading
-
-    from relpose_cli.api import _Beside
-
-    started = threading.Event()
-    job = _Beside(lambda: started.wait(5) and "colmap")
-    assert started.set() is None and job.result() == "colmap"
-
-    def fails():
-        raise RelposeError("broken")
-
-    job = _Beside(fails)
-    with pytest.raises(RelposeError, match="broken"):
-        job.result()
-
-
-def test_solve_starts_the_geometry_before_it_imports_torch():
-    """`relpose solve`'s reconstruction runs beside the torch import: nothing the command
-    needs before the model is loaded may import torch."""
+def test_solve_needs_no_torch_before_the_model():
+    """`relpose solve` imports torch only where the geometry leaves photos to the model: nothing
+    the command needs before the model is loaded may import torch."""
     import subprocess
     import sys
 

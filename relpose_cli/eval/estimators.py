@@ -76,15 +76,13 @@ def model_estimator(
         images = to_tensor(list(views.crops))
         base = replace(opts, method="coordinate-ascent", faithful=False, seed=views.seed)
         if method in GEOMETRY_METHODS:
-            from relpose_cli.inference.pipeline import (
-                colmap_hybrid_rotations,
-                colmap_only_rotations,
-            )
+            from relpose_cli.inference.geometry_only import colmap_only_rotations
+            from relpose_cli.inference.pipeline import colmap_hybrid_rotations
 
             frames = needs(views.frames, method, "full frames (Views.frames)")
             recon = reconstruct_frames(frames, views.boxes, views.seed)
             if GEOMETRY_METHODS[method] == "only":
-                return colmap_only_rotations(recon, len(frames)).rotations.numpy()
+                return colmap_only_rotations(recon, len(frames)).rotations
             net = needs(model, method, "a RelPose model (--weights)")
             with torch.no_grad():
                 res = colmap_hybrid_rotations(net, images, recon, base)

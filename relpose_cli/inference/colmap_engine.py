@@ -41,6 +41,7 @@ from relpose_cli.inference.sparse_model import colour_points, sparse_from_pycolm
 from relpose_cli.log import logger
 
 MAPPERS = ("incremental", "global")
+MIN_REGISTERED = 3  # fewer registered images than this: the solve is the learned one
 # The reference pipeline's feature settings, pycolmap 4.2's defaults except SIFT on at most
 # MAX_IMAGE_SIZE px on the long side (so with its upsampled first octave and 8192 features),
 # every pair matched and verified with its default RANSAC: the cheaper settings tried before

@@ -10,8 +10,8 @@ Geometry (`relpose solve --geometry`, relpose_cli.inference.colmap_engine): pyco
 reconstruction of the photos, where it registers at least MIN_REGISTERED of them, gives fixed
 cameras and the learned energies place the rest (`colmap_hybrid_rotations`); with fewer, the
 result is the learned solve bit for bit. Registered cameras the learned model contradicts
-(`learned_check`) are placed like unregistered ones. `colmap_only_rotations` is the
-reconstruction alone.
+(`learned_check`) are placed like unregistered ones. The reconstruction alone is
+`geometry_only.colmap_only_rotations`, which needs no torch.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from torch import Tensor
 
 from relpose_cli.errors import RelposeError
 from relpose_cli.inference import learned_check
+from relpose_cli.inference.colmap_engine import MIN_REGISTERED
 from relpose_cli.inference.options import SolveOptions
 from relpose_cli.inference.pairwise import (
     ModelScorer,
@@ -183,7 +184,6 @@ def pairwise_accuracy(
     return {t: accuracy(errors, t) for t in thresholds}
 
 
-MIN_REGISTERED = 3  # fewer COLMAP-registered images than this: solve learned-only
 
 
 def colmap_hybrid_rotations(
@@ -256,28 +256,3 @@ def colmap_hybrid_rotations(
     R = regauge(R)
     settings = {**settings, "new": new, **extra, "colmap_used": True}
     return SolveResult(R, camera_confidence(scorer, R), history, scorer.table, settings)
-
-
-def colmap_only_rotations(recon, n: int, geometry: str = "only") -> SolveResult:
-    """The reconstruction alone, no model (`--geometry only`, or "auto" when it registered every
-    image): registered cameras as COLMAP has them, gauged so the first registered one is I;
-    every other image gets I and confidence 0 (one warning line names how many)."""
-    registered = sorted(k for k in recon.rotations if 0 <= k < n)
-    R = torch.eye(3, dtype=torch.float64).repeat(n, 1, 1)
-    confidence = torch.zeros(n, dtype=torch.float64)
-    if registered:
-        anchor = torch.as_tensor(recon.rotations[registered[0]], dtype=torch.float64).T
-        for k in registered:
-            R[k] = orthonormalise(torch.as_tensor(recon.rotations[k], dtype=torch.float64) @ anchor)
-            confidence[k] = 1.0
-    if len(registered) < n:
-        logger.warning("--geometry only: COLMAP registered %d of %d images; the others keep "
-                       "the identity rotation (confidence 0)", len(registered), n)
-    settings = {"method": "colmap", "geometry": geometry, "colmap_mapper": recon.mapper,
-                "colmap_counts": dict(recon.counts),
-                "colmap_registered": len(registered),
-                "colmap_weak": len(recon.weak),
-                "colmap_verified_edges": recon.verified_edges}
-    if geometry == "auto":
-        settings["colmap_used"] = True
-    return SolveResult(R, confidence, [], None, settings)
