@@ -333,14 +333,15 @@ def known_focal(photo_set, focal: float | None) -> tuple[np.ndarray | None, str]
     return None, "default"
 
 
+MIN_FOCAL_IMAGES = 3  # a mapper's focal refined over fewer registered photos is not trusted
+
+
 def final_focal(photo_set, recon, prior: np.ndarray | None, source: str
                 ) -> tuple[np.ndarray | None, str]:
     """The focal to write: a known one (--focal, EXIF), else COLMAP's shared focal when it is
     plausible (refined by the mapper when it registered enough images, else the view graph's
     self-calibration, else the bundle adjustment of the calibration's check mapper, which
     builds a model where the main mapper may not), else None (the default field of view)."""
-    from relpose_cli.inference.colmap_engine import MIN_REGISTERED
-
     if prior is not None or recon is None:
         return prior, source
     longest = max(max(size) for size in photo_set.sizes)
@@ -348,7 +349,7 @@ def final_focal(photo_set, recon, prior: np.ndarray | None, source: str
     def plausible(f: float | None) -> bool:  # fields of view between ~10° and ~100°
         return f is not None and 0.4 * longest <= f <= 6 * longest
 
-    if len(recon.rotations) >= MIN_REGISTERED and plausible(recon.focal):
+    if len(recon.rotations) >= MIN_FOCAL_IMAGES and plausible(recon.focal):
         return np.full(len(photo_set), float(recon.focal)), "colmap"
     for f in (recon.calibrated_focal, recon.bundle_adjusted_focal):
         if plausible(f):

@@ -14,10 +14,8 @@ from relpose_cli.data.folder import displayed_mask, keypoint_region, load_photo_
 from relpose_cli.data.images import mask_box, orient_box
 from relpose_cli.geometry.rotations import random_rotations
 from relpose_cli.inference.colmap_engine import (
-    MASK_MARGIN,
     Reconstruction,
     _write_masks,
-    grow_mask,
     reconstruct,
     supported,
 )
@@ -203,14 +201,6 @@ def test_failing_reconstruction_is_one_warning_and_no_cameras(monkeypatch, caplo
     assert len(warnings) == 1 and "database is locked" in warnings[0].getMessage()
 
 
-def _disc_grown(fg: np.ndarray, radius: float) -> np.ndarray:
-    """Brute-force disc dilation (radius in pixels) of a small bool mask, for checking."""
-    ys, xs = np.nonzero(fg)
-    yy, xx = np.mgrid[0:fg.shape[0], 0:fg.shape[1]]
-    d2 = (yy[..., None] - ys) ** 2 + (xx[..., None] - xs) ** 2
-    return (d2 <= radius**2).any(-1)
-
-
 def test_support_keeps_cameras_the_geometry_pins_down():
     from relpose_cli.inference import colmap_engine as ce
 
@@ -223,18 +213,6 @@ def test_support_keeps_cameras_the_geometry_pins_down():
              (5, 9, 500)]  # 9 is not registered: no support for 5
     assert supported(points, edges) == [0, 1, 3]  # 3: seen by many points, no edge needed
     assert supported({}, edges) == []
-
-
-def test_grow_mask_is_a_disc_of_the_margin():
-    m = np.zeros((50, 40), np.float32)
-    m[20:30, 15:22] = 1.0
-    m[0, 0] = 0.3  # below the 0.4 threshold: not the object
-    grown = grow_mask(m, 0.1)  # 5 px on the 50-px long side
-    assert np.array_equal(grown, _disc_grown(m > 0.4, 5.0))
-    assert np.array_equal(grow_mask(m, 0.0), m > 0.4)
-    shrunk = grow_mask(m, -0.04)  # 2 px: the 10 x 7 block keeps its 6 x 3 core
-    assert shrunk.sum() == 18 and shrunk[22:28, 17:20].all()
-    assert np.array_equal(grow_mask(m, -0.06), m > 0.4)  # a 4 x 1 core is too thin: as given
 
 
 @pytest.mark.parametrize("orientation", range(1, 9))
@@ -262,18 +240,18 @@ def test_given_masks_become_the_colmap_mask_files(tmp_path):
     names, sizes = ["0.png", "1.png", "2.png", "3.png"], [(60, 40)] * 3 + [(40, 60)]
     boxes = [(0, 0, 30, 20), (5, 6, 25, 30), None, None]
     given = [obj, None, None, stored]
-    assert _write_masks(masks, names, sizes, boxes, given, [1, 1, 1, 6], margin=0.05)
+    assert _write_masks(masks, names, sizes, boxes, given, [1, 1, 1, 6])
 
     def written(k: int) -> np.ndarray:
         return np.asarray(Image.open(masks / f"{names[k]}.png")) > 0
 
-    assert np.array_equal(written(0), _disc_grown(obj > 0, 3.0))  # grown by 5% of 60 px
+    assert np.array_equal(written(0), obj > 0)  # the mask as given
     box = np.zeros((40, 60), bool)
     box[6:30, 5:25] = True
     assert np.array_equal(written(1), box)  # no mask: its box
     assert written(2).all()  # neither: the whole image
     turned = displayed_mask(stored, (40, 60), 6) > 0.4
-    assert np.array_equal(written(3), _disc_grown(turned, 3.0))
+    assert np.array_equal(written(3), turned)
     assert not _write_masks(masks, names, sizes, None, [None] * 4)
 
 
@@ -293,7 +271,7 @@ def test_reconstruct_hands_the_extractor_the_masks(monkeypatch, tmp_path):
     obj[20:30, 20:30] = True
     rec = reconstruct(paths, [(50, 50)] * 2, [None, (0, 0, 10, 10)], masks=[obj, None])
     assert rec.rotations == {}
-    assert np.array_equal(seen["000.png"], grow_mask(obj, MASK_MARGIN))
+    assert np.array_equal(seen["000.png"], obj)
     assert seen["001.png"].sum() == 100  # the box
 
 

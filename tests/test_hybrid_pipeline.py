@@ -101,7 +101,7 @@ def fake_colmap(monkeypatch):
 
 def test_hybrid_with_too_few_registered_is_the_learned_solve_for_any_method(model):
     images = _images()
-    recon = Reconstruction({0: TRUTH[0], 1: TRUTH[1]}, 500.0)
+    recon = Reconstruction({0: TRUTH[0]}, 500.0)  # one camera: no relative rotation to keep
     with torch.no_grad():
         for method in ("mst", "coordinate-ascent"):
             opts = replace(SMALL, method=method, seed=2)
@@ -110,6 +110,15 @@ def test_hybrid_with_too_few_registered_is_the_learned_solve_for_any_method(mode
             assert torch.equal(learned.rotations, hybrid.rotations)
             assert torch.equal(learned.confidence, hybrid.confidence)
             assert not hybrid.settings["colmap_used"] and hybrid.settings["method"] == method
+
+
+def test_two_registered_cameras_keep_their_relative_rotation(model):
+    images = _images()
+    recon = Reconstruction({1: TRUTH[1], 2: TRUTH[2]}, 500.0)
+    with torch.no_grad():
+        res = pl.colmap_hybrid_rotations(model, images, recon, SMALL)
+    assert res.settings["colmap_used"] and res.settings["new"] == [0, 3]
+    assert relative_rotation_errors(res.rotations[1:3], TRUTH[1:3]).max() < 1e-6
 
 
 def test_hybrid_keeps_the_registered_cameras_and_places_the_rest(model):

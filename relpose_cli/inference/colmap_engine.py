@@ -7,7 +7,7 @@ size and EXIF phone model (SIMPLE_RADIAL, so COLMAP refines one focal length for
 one capture, which share their lens; `colmap_images.camera_groups`), self-calibrated from the
 view graph without EXIF (`focal_calibration`); the photos linked or, where COLMAP cannot read
 them (HEIC, WebP, AVIF, CMYK, EXIF-rotated) or they are above 12 MP, handed over as converted
-copies (`colmap_images.stage_images`); SIFT inside the masks (slightly shrunk) or boxes the
+copies (`colmap_images.stage_images`); SIFT inside the masks or boxes the
 caller passes (`folder.keypoint_region`: the object on a turntable, whose still background
 would give the room's rotation; the whole photos otherwise). The kept reconstruction's cameras
 are returned by image index, those the geometry pins down only weakly listed (`supported`);
@@ -25,7 +25,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from PIL import Image
 
@@ -41,7 +40,9 @@ from relpose_cli.inference.sparse_model import colour_points, sparse_from_pycolm
 from relpose_cli.log import logger
 
 MAPPERS = ("incremental", "global")
-MIN_REGISTERED = 3  # fewer registered images than this: the solve is the learned one
+# fewer registered images than this: the solve is the learned one (two registered photos are
+# one verified relative rotation, and COLMAP's own pipeline keeps them)
+MIN_REGISTERED = 2
 # The reference pipeline's feature settings, pycolmap 4.2's defaults except SIFT on at most
 # MAX_IMAGE_SIZE px on the long side (so with its upsampled first octave and 8192 features),
 # every pair matched and verified with its default RANSAC: the cheaper settings tried before
@@ -50,10 +51,6 @@ MIN_REGISTERED = 3  # fewer registered images than this: the solve is the learne
 # gold_cape and renders but together lost registrations the reference makes on other captures
 # (docs/experiments.md, "Hybrid v3").
 MAX_IMAGE_SIZE = 1000
-# Object masks are shrunk by 2% of the long side: keypoints on the silhouette see the background
-# too, which stands still on a turntable and pulls towards the room (docs/experiments.md).
-MASK_MARGIN = -0.02
-MIN_KEPT = 0.25  # a shrunk mask keeping less of the object than this: the mask as given
 # A registered camera is well supported where the geometry pins it down: it observes at least
 # MIN_POINTS of the model's 3D points, and either WELL_SEEN of them or one two-view edge to
 # another registered image that is a general epipolar geometry (COLMAP's CALIBRATED /
@@ -202,23 +199,6 @@ def _general_edges(pycolmap, database: Path, index: dict[str, int]) -> list[tupl
     return edges
 
 
-def grow_mask(mask: np.ndarray, margin: float = MASK_MARGIN) -> np.ndarray:
-    """The (H, W) bool foreground of a [0, 1] mask grown (margin > 0) or shrunk (margin < 0) by
-    a disc of radius |margin| times the image's long side. A thin object that shrinking would
-    leave with under MIN_KEPT of its pixels keeps its mask as given."""
-    fg = np.asarray(mask) > MASK_THRESHOLD
-    radius = abs(margin) * max(fg.shape)
-    if radius < 0.5 or not fg.any():
-        return fg
-    # distance of every pixel to the nearest pixel of the other side: exact disc morphology
-    other = fg if margin < 0 else ~fg
-    dist = cv2.distanceTransform(other.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    if margin > 0:
-        return dist <= radius
-    core = dist > radius
-    return core if core.sum() >= MIN_KEPT * fg.sum() else fg
-
-
 def _box_mask(box, w: int, h: int) -> np.ndarray:
     mask = np.zeros((h, w), bool)
     x1, y1, x2, y2 = (int(round(float(v))) for v in box)
@@ -229,10 +209,10 @@ def _box_mask(box, w: int, h: int) -> np.ndarray:
 def _write_masks(folder: Path, names: Sequence[str], sizes: Sequence[tuple[int, int]],
                  boxes: Sequence | None, masks: Sequence | None = None,
                  orientations: Sequence[int] | None = None,
-                 margin: float = MASK_MARGIN,
                  out_sizes: Sequence[tuple[int, int]] | None = None) -> bool:
-    """COLMAP mask files (white = keep features): the object mask, grown or shrunk by `margin`
-    (`grow_mask`), where one is given, else the object box, else the whole image; False (no
+    """COLMAP mask files (white = keep features): the object mask as given (a mask shrunk by
+    2 % of the long side lost registrations COLMAP makes with it), else the object box, else
+    the whole image; False (no
     files) when there are neither. out_sizes: the (w, h) of the images COLMAP reads where they
     are copies smaller than the photos (`colmap_images.stage_images`)."""
     if (boxes is None or all(b is None for b in boxes)) and (
@@ -246,7 +226,7 @@ def _write_masks(folder: Path, names: Sequence[str], sizes: Sequence[tuple[int, 
         if masks is not None and masks[k] is not None:
             orient = orientations[k] if orientations is not None else 1
             try:
-                keep = grow_mask(displayed_mask(masks[k], (w, h), orient, name), margin)
+                keep = displayed_mask(masks[k], (w, h), orient, name) > MASK_THRESHOLD
             except RelposeError as e:
                 logger.warning("image %d: unusable mask (%s); using its box", k, e)
             if keep is not None and not keep.any():
@@ -271,7 +251,6 @@ def reconstruct(
     orientations: Sequence[int] | None = None,
     seed: int = 0,
     masks: Sequence | None = None,
-    mask_margin: float = MASK_MARGIN,
     focal: float | None = None,
     models: Sequence[str] | None = None,
 ) -> Reconstruction:
@@ -281,8 +260,7 @@ def reconstruct(
 
     masks: optional per-photo object masks (PNG paths or (h, w) arrays, None for a photo
     without one) in displayed or stored pixels, or scaled (`folder.displayed_mask`). Features
-    are then taken on the object only, its mask grown (> 0) or shrunk (< 0, the default) by
-    `mask_margin` times the long side; photos without a usable mask keep their box (or the
+    are then taken on the object only; photos without a usable mask keep their box (or the
     whole image). focal: a known focal in pixels (--focal, EXIF) the shared camera starts from;
     without it the focal is self-calibrated from the view graph (`focal_calibration`) before
     mapping, and the mapper refines it either way. models: each photo's EXIF "Make Model"
@@ -297,13 +275,13 @@ def reconstruct(
     pycolmap.logging.minloglevel = 3  # COLMAP logs every step: keep its lines off the terminal
     try:
         return _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed, masks,
-                            mask_margin, focal, models)
+                            focal, models)
     finally:
         pycolmap.logging.minloglevel = level
 
 
 def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
-                 masks=None, mask_margin: float = MASK_MARGIN,
+                 masks=None,
                  focal: float | None = None, models=None) -> Reconstruction:
     from relpose_cli.inference.focal_calibration import MIN_INLIERS, Calibration, calibrate
 
@@ -318,7 +296,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
         names = staged.names
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "SIMPLE_RADIAL"
-        masked = _write_masks(mask_dir, names, sizes, boxes, masks, orientations, mask_margin,
+        masked = _write_masks(mask_dir, names, sizes, boxes, masks, orientations,
                               out_sizes=staged.sizes)
         if masked:
             reader.mask_path = str(mask_dir)
