@@ -75,14 +75,17 @@ def test_where_colmaps_defaults_register_every_view_the_solve_keeps_every_view(w
     assert sol.cameras.meta["model"] is None  # every camera placed: no model loaded
 
 
-def test_where_the_geometry_places_every_photo_torch_is_never_imported(walk_540x960):
+def test_where_the_geometry_places_every_photo_torch_is_never_imported(walk_540x960, tmp_path):
+    """The command as people run it, its table, cams.json and COLMAP export included."""
     pytest.importorskip("pycolmap")
-    code = ("import sys\nfrom relpose_cli import api\n"
-            f"sol = api.solve({str(walk_540x960[0])!r})\n"
-            "print(sol.cameras.meta['solver']['geometry'], 'torch' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True)
-    assert out.stdout.split()[-2:] == ["auto", "False"]
+    out = subprocess.run([sys.executable, "-X", "importtime", "-m", "relpose_cli", "solve",
+                          str(walk_540x960[0]), "--out", str(tmp_path / "cams.json"),
+                          "--colmap", str(tmp_path / "sparse")],
+                         capture_output=True, text=True, check=True)
+    imported = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines()
+                if line.startswith("import time:")}
+    assert "relpose_cli.export.colmap" in imported and "torch" not in imported
+    assert (tmp_path / "sparse" / "images.txt").is_file()
 
 
 def test_both_mappers_run_on_one_matched_database(walk_540x960, monkeypatch):
