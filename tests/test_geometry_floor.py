@@ -89,22 +89,34 @@ def test_where_the_geometry_places_every_photo_torch_is_never_imported(walk_540x
 
 
 def test_both_mappers_run_on_one_matched_database(walk_540x960, monkeypatch):
+    """Where the incremental mapper leaves photos out (here: made to fail), the global one runs
+    on the same matched database; where it registers every photo, the global one is skipped."""
     pytest.importorskip("pycolmap")
     folder, _ = walk_540x960
+    paths = sorted((folder / "images").iterdir())
     seen = []
     real = colmap_engine.run_mapper
 
     def spy(pycolmap, database, images, out, mapper, seed):
-        seen.append((mapper, Path(database), Path(database).stat().st_size))
+        seen.append((mapper, Path(database)))
         return real(pycolmap, database, images, out, mapper, seed)
 
     monkeypatch.setattr(colmap_engine, "run_mapper", spy)
-    paths = sorted((folder / "images").iterdir())
     rec = colmap_engine.reconstruct(paths, [(W, H)] * len(paths))
-    assert sorted(m for m, _, _ in seen) == ["global", "incremental"]
-    assert len({db for _, db, _ in seen}) == 1  # one extraction and matching for both
-    assert set(rec.counts) == {"global", "incremental"}
-    assert rec.mapper == max(rec.counts, key=lambda m: (rec.counts[m], m == "incremental"))
+    assert [m for m, _ in seen] == ["incremental"] and rec.counts == {"incremental": 6}
+
+    def failing(pycolmap, database, images, out, mapper, seed):
+        if mapper == "incremental":
+            seen.append((mapper, Path(database)))
+            raise RuntimeError("no initial pair")
+        return spy(pycolmap, database, images, out, mapper, seed)
+
+    seen.clear()
+    monkeypatch.setattr(colmap_engine, "run_mapper", failing)
+    rec = colmap_engine.reconstruct(paths, [(W, H)] * len(paths))
+    assert [m for m, _ in seen] == ["incremental", "global"]
+    assert len({db for _, db in seen}) == 1  # one extraction and matching for both
+    assert rec.counts == {"incremental": 0, "global": 6} and rec.mapper == "global"
 
 
 def _learned_only_with_one_warning(folder: Path, caplog) -> None:

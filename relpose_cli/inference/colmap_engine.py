@@ -134,15 +134,21 @@ def _largest(maps: dict, index: dict[str, int], edges: Sequence[tuple[int, int, 
 def _map(pycolmap, shared: Path, apart: Path, images: Path, out: Path, index: dict[str, int],
          edges: Sequence[tuple[int, int, int]], scales: Sequence[tuple[float, float]],
          seed: int) -> dict[str, tuple[Reconstruction, object | None]]:
-    """{label: (`Reconstruction`, pycolmap model)} of both MAPPERS on the `shared` cameras'
-    database and, where they leave photos out and the photos share cameras, of both again on
-    `apart`, the same matches with COLMAP's own camera per image ("incremental/per-image")."""
+    """{label: (`Reconstruction`, pycolmap model)} of the MAPPERS on the `shared` cameras'
+    database and, where they leave photos out and the photos share cameras, again on `apart`,
+    the same matches with COLMAP's own camera per image ("incremental/per-image"). Once one
+    registers every photo the others are not run: they could only tie, and a tie keeps it."""
     results: dict[str, tuple[Reconstruction, object | None]] = {}
+
+    def complete() -> bool:  # a result registering every photo: no other can register more
+        return max((len(r.rotations) for r, _ in results.values()), default=0) == len(index)
+
     for database, suffix in ((shared, ""), (apart, "/per-image")):
-        if suffix and (database == shared or max(
-                len(r.rotations) for r, _ in results.values()) == len(index)):
+        if suffix and (database == shared or complete()):
             break
         for mapper in MAPPERS:
+            if complete():
+                break
             label = mapper + suffix
             (out / label).mkdir(parents=True)
             try:
