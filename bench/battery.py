@@ -42,7 +42,7 @@ import numpy as np
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import CONVENTION, linked, machine_load  # noqa: E402
+from common import linked, machine_load, write_reference  # noqa: E402
 
 from relpose_cli.data.folder import GT_FILE, load_photo_set  # noqa: E402
 from relpose_cli.data.sampling import draws  # noqa: E402
@@ -117,24 +117,9 @@ def colmap_truth(src: Path, dst: Path) -> Path:
     reg = regs[mapper]
     tmp_dst = dst.with_name(dst.name + ".part")
     shutil.rmtree(tmp_dst, ignore_errors=True)
-    (tmp_dst / "images").mkdir(parents=True)
-    frames = []
-    for k, name in enumerate(names):
-        if name not in reg:
-            continue
-        p = ps.paths[k]
-        (tmp_dst / "images" / p.name).symlink_to(p.resolve())
-        mask = src / "masks" / f"{p.stem}.png"
-        if mask.is_file():
-            (tmp_dst / "masks").mkdir(exist_ok=True)
-            (tmp_dst / "masks" / mask.name).symlink_to(mask.resolve())
-        w, h = ps.sizes[k]
-        K = [[float(max(w, h)), 0.0, w / 2], [0.0, float(max(w, h)), h / 2], [0.0, 0.0, 1.0]]
-        frames.append({"file": f"images/{p.name}", "width": w, "height": h, "K": K,
-                       "R": reg[name].tolist(), "t": [0.0, 0.0, 1.0]})
-    (tmp_dst / GT_FILE).write_text(json.dumps({"convention": CONVENTION, "frames": frames}))
+    write_reference(ps, src, {k: reg[n] for k, n in enumerate(names) if n in reg}, tmp_dst)
     tmp_dst.rename(dst)
-    print(f"{src}: the reference ({mapper}) registers {len(frames)} of {len(names)} frames")
+    print(f"{src}: the reference ({mapper}) registers {len(reg)} of {len(names)} frames")
     return dst
 
 

@@ -146,9 +146,16 @@ def colmap_reference(folder: Path, dst: Path) -> Path | None:
     print(f"{folder}: reference COLMAP registers {len(keep)} of {len(names)} frames")
     if len(keep) < 3:
         return None
+    write_reference(ps, folder, {k: reg[names[k]] for k in keep}, dst)
+    return dst
+
+
+def write_reference(ps, folder: Path, rotations: dict[int, np.ndarray], dst: Path) -> None:
+    """dst: the photos of `ps` (loaded from folder) with a rotation in `rotations` ({index:
+    R_cam_from_world}), linked with their masks, and a cameras_gt.json of those rotations."""
     (dst / "images").mkdir(parents=True)
     frames = []
-    for k in keep:
+    for k, R in sorted(rotations.items()):
         p = ps.paths[k]
         (dst / "images" / p.name).symlink_to(p.resolve())
         mask = folder / "masks" / f"{p.stem}.png"
@@ -158,6 +165,5 @@ def colmap_reference(folder: Path, dst: Path) -> Path | None:
         w, h = ps.sizes[k]
         K = [[float(max(w, h)), 0.0, w / 2], [0.0, float(max(w, h)), h / 2], [0.0, 0.0, 1.0]]
         frames.append({"file": f"images/{p.name}", "width": w, "height": h, "K": K,
-                       "R": reg[names[k]].tolist(), "t": [0.0, 0.0, 1.0]})
-    (dst / "cameras_gt.json").write_text(json.dumps({"convention": CONVENTION, "frames": frames}))
-    return dst
+                       "R": np.asarray(R).tolist(), "t": [0.0, 0.0, 1.0]})
+    (dst / GT_FILE).write_text(json.dumps({"convention": CONVENTION, "frames": frames}))

@@ -40,3 +40,50 @@ def room_scene():
                          part(floor, tiles(6), 0.2)], "room")
 
 
+
+
+def render_walk(folder, views: int, width: int, height: int, focal: float, distance: float,
+                step_deg: float, elevation_deg) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """`views` views of `room_scene` walking around the box, `step_deg` apart in azimuth at
+    elevation_deg(k) degrees, saved as folder/view_K.png -> (names, R (V, 3, 3), t (V, 3));
+    skips the test without headless GL."""
+    import math
+
+    import pytest
+    from PIL import Image
+
+    try:
+        from relpose_cli.synthetic.render import Camera, Lights, get_renderer
+
+        renderer = get_renderer()
+        scene = room_scene()
+    except Exception as e:  # noqa: BLE001 - no headless GL here
+        pytest.skip(f"cannot render: {e}")
+    names, Rs, ts = [], [], []
+    for k in range(views):
+        az, el = math.radians(step_deg * k), math.radians(elevation_deg(k))
+        C = distance * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
+                                 math.sin(el)])
+        R = look_at(C)
+        cam = Camera(R, -R @ C, focal, focal, width / 2, height / 2, width, height)
+        rgb, _ = renderer.render(scene, cam, Lights(np.array([[0.3, 0.2, 0.93]]),
+                                                    np.ones((1, 3)), np.full(3, 0.45)))
+        names.append(f"view_{k}.png")
+        Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8)).save(folder / names[-1])
+        Rs.append(R)
+        ts.append(-R @ C)
+    return names, np.stack(Rs), np.stack(ts)
+
+
+def hide_module(monkeypatch, module: str) -> None:
+    """Make `import module` raise ImportError for the rest of the test."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def hidden(name, *args, **kwargs):
+        if name == module:
+            raise ImportError(f"no {module}")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", hidden)

@@ -1,6 +1,5 @@
 """pycolmap as the geometric engine (`--geometry auto|only`): reconstruction and hybrid v2."""
 
-import builtins
 import logging
 import math
 from pathlib import Path
@@ -9,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from scenes import hide_module  # tests/scenes.py
 
 from relpose_cli.data.folder import displayed_mask, keypoint_region, load_photo_set
 from relpose_cli.data.images import mask_box, orient_box
@@ -164,14 +164,7 @@ def test_masks_follow_the_turning_object_not_the_still_background(still_turntabl
 
 
 def test_missing_pycolmap_is_one_warning_and_no_cameras(monkeypatch, caplog, tmp_path):
-    real_import = builtins.__import__
-
-    def no_pycolmap(name, *args, **kwargs):
-        if name == "pycolmap":
-            raise ImportError("no pycolmap")
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_pycolmap)
+    hide_module(monkeypatch, "pycolmap")
     with caplog.at_level(logging.WARNING, logger="relpose"):
         rec = reconstruct([tmp_path / "a.png", tmp_path / "b.png"], [(8, 8)] * 2)
     assert rec.rotations == {} and rec.focal is None

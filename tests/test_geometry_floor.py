@@ -5,7 +5,6 @@ the learned model's, with one warning line."""
 
 from __future__ import annotations
 
-import builtins
 import logging
 import math
 import subprocess
@@ -15,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
-from scenes import look_at, room_scene  # tests/scenes.py
+from scenes import hide_module, render_walk  # tests/scenes.py
 
 from relpose_cli import api
 from relpose_cli.eval.colmap_baseline import run_colmap_mappers
@@ -28,28 +26,10 @@ W, H, FOCAL, DIST = 540, 960, 768.0, 2.6  # a phone held upright
 @pytest.fixture(scope="module")
 def walk_540x960(tmp_path_factory) -> tuple[Path, list[np.ndarray]]:
     """Six 540x960 views walking around the box in its room, 10° apart -> (folder, truth R)."""
-    try:
-        from relpose_cli.synthetic.render import Camera, Lights, get_renderer
-
-        renderer = get_renderer()
-        scene = room_scene()
-    except Exception as e:  # noqa: BLE001 - no headless GL here
-        pytest.skip(f"cannot render: {e}")
     folder = tmp_path_factory.mktemp("walk540")
     (folder / "images").mkdir()
-    Rs = []
-    for k in range(6):
-        az, el = math.radians(10 * k), math.radians(20 + 2 * k)
-        C = DIST * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
-                             math.sin(el)])
-        R = look_at(C)
-        cam = Camera(R, -R @ C, FOCAL, FOCAL, W / 2, H / 2, W, H)
-        rgb, _ = renderer.render(scene, cam, Lights(np.array([[0.3, 0.2, 0.93]]),
-                                                    np.ones((1, 3)), np.full(3, 0.45)))
-        Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8)).save(
-            folder / "images" / f"view_{k}.png")
-        Rs.append(R)
-    return folder, Rs
+    _, Rs, _ = render_walk(folder / "images", 6, W, H, FOCAL, DIST, 10, lambda k: 20 + 2 * k)
+    return folder, list(Rs)
 
 
 def _max_error(R: np.ndarray, truth: list[np.ndarray]) -> float:
@@ -130,14 +110,7 @@ def _learned_only_with_one_warning(folder: Path, caplog) -> None:
 
 def test_without_pycolmap_the_solve_is_learned_with_one_warning(walk_540x960, monkeypatch,
                                                                 caplog):
-    real_import = builtins.__import__
-
-    def no_pycolmap(name, *args, **kwargs):
-        if name == "pycolmap":
-            raise ImportError("no pycolmap")
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_pycolmap)
+    hide_module(monkeypatch, "pycolmap")
     _learned_only_with_one_warning(walk_540x960[0], caplog)
 
 

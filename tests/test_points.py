@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from scenes import look_at, room_scene  # tests/scenes.py
+from scenes import look_at, render_walk  # tests/scenes.py
 from typer.testing import CliRunner
 
 from relpose_cli.cli.app import app
@@ -39,29 +39,9 @@ SIZE, FOCAL, DIST = 384, 400.0, 2.6
 @pytest.fixture(scope="module")
 def walk_around(tmp_path_factory):
     """Eight 384-px views walking around the box, 12° apart -> (folder, names, truth R, t)."""
-    try:
-        from relpose_cli.synthetic.render import Camera, Lights, get_renderer
-
-        renderer = get_renderer()
-        scene = room_scene()
-    except Exception as e:  # noqa: BLE001 - no headless GL here
-        pytest.skip(f"cannot render: {e}")
     folder = tmp_path_factory.mktemp("walk")
-    names, Rs, ts = [], [], []
-    for k in range(8):
-        az, el = math.radians(12 * k), math.radians(20)
-        C = DIST * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
-                             math.sin(el)])
-        R = look_at(C)
-        t = -R @ C
-        cam = Camera(R, t, FOCAL, FOCAL, SIZE / 2, SIZE / 2, SIZE, SIZE)
-        rgb, _ = renderer.render(scene, cam, Lights(np.array([[0.3, 0.2, 0.93]]), np.ones((1, 3)),
-                                                    np.full(3, 0.45)))
-        names.append(f"view_{k}.png")
-        Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8)).save(folder / names[-1])
-        Rs.append(R)
-        ts.append(t)
-    return folder, names, np.stack(Rs), np.stack(ts)
+    names, Rs, ts = render_walk(folder, 8, SIZE, SIZE, FOCAL, DIST, 12, lambda k: 20)
+    return folder, names, Rs, ts
 
 
 @pytest.fixture(scope="module")
