@@ -54,8 +54,8 @@ REFERENCE_SIZE = 1000  # SIFT's cap of the reference pipeline, as in the issue
 # ---------------------------------------------------------------- sets
 
 
-def parse_set(spec: str, cache: Path) -> tuple[str, Path, bool, bool]:
-    """SET -> (label, folder with images/ and cameras_gt.json, with masks, colmap reference)."""
+def parse_set(spec: str, cache: Path) -> tuple[str, Path, bool]:
+    """SET -> (label, folder with images/ and cameras_gt.json, with masks)."""
     flags = spec.split(":")
     path, _, px = flags[0].partition("@")
     src = Path(path)
@@ -70,7 +70,7 @@ def parse_set(spec: str, cache: Path) -> tuple[str, Path, bool, bool]:
     if px:
         root = scaled_copy(root, int(px), cache / ("-".join(src.parts[-2:]) + f"@{px}"))
     masks = "nomask" not in flags[1:] and (root / "masks").is_dir()
-    return label, root, masks, colmap
+    return label, root, masks
 
 
 def scaled_copy(src: Path, px: int, dst: Path) -> Path:
@@ -243,7 +243,7 @@ def run(args) -> None:
             done.add((d["set"], d["n"], d["draw"], d["method"]))
     print(machine_load(), flush=True)
     for spec in args.sets:
-        label, root, masks, _ = parse_set(spec, args.cache)
+        label, root, masks = parse_set(spec, args.cache)
         src = load_photo_set(root, box="whole")
         R_all = {n: src.gt[n].R for n in src.names}
         for n in (int(v) for v in args.ns.split(",")):

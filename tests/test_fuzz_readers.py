@@ -147,12 +147,19 @@ VALID_CAMS = {
 }
 
 
-@FUZZ
-@given(doc=mutated(VALID_CAMS) | JSON)
-def test_cams_json_reader(doc):
+@contextlib.contextmanager
+def _cams_file(doc):
+    """`doc` written as a cams.json in a temporary folder -> its path."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "cams.json"
         path.write_text(_dumps(doc))
+        yield path
+
+
+@FUZZ
+@given(doc=mutated(VALID_CAMS) | JSON)
+def test_cams_json_reader(doc):
+    with _cams_file(doc) as path:
         cams = works_or_one_line(read_cameras, path)
         if cams is not None:
             assert np.all(np.isfinite(cams.R)) and np.all(cams.focal > 0)
@@ -170,9 +177,7 @@ for _k, _im in enumerate(VALID_CAMS_2["images"]):
 def test_cams_json_version_2_fields(doc):
     from relpose_cli.export.json_io import read_image_fields
 
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "cams.json"
-        path.write_text(_dumps(doc))
+    with _cams_file(doc) as path:
         cams = works_or_one_line(read_cameras, path)
         fields = read_image_fields(path)  # never raises; keeps the valid fields only
         for f in fields.values():
