@@ -21,6 +21,7 @@ import numpy as np
 from relpose_cli.errors import RelposeError
 from relpose_cli.geometry.cameras import Cameras
 from relpose_cli.inference.options import SolveOptions
+from relpose_cli.log import logger
 from relpose_cli.progress import progress as make_progress
 
 EXPORTS = ("json", "colmap", "ply", "nerfstudio", "plot", "html")
@@ -79,18 +80,23 @@ def solve(
         register = read_cameras(register)
     if weights is not None and options.geometry != "only":
         check_checkpoint_file(Path(weights))  # before the geometry starts
-    photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks, box=box)
+    # automatic boxes for a geometry solve are found beside the reconstruction (`_reconstruction`)
+    geometry = register is None and options.geometry != "off"
+    photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks,
+                               box="whole" if geometry else box)
+    auto = geometry and box == "auto" and photo_set.boxes is None
     if progress is None:
         with make_progress(quiet=True) as bar:
-            return _solve(photo_set, options, weights, focal, distance, register, bar)
-    return _solve(photo_set, options, weights, focal, distance, register, progress)
+            return _solve(photo_set, options, weights, focal, distance, register, bar, auto)
+    return _solve(photo_set, options, weights, focal, distance, register, progress, auto)
 
 
-def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar) -> Solution:
+def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar,
+           auto: bool = False) -> Solution:
     prior, focal_source = known_focal(photo_set, focal)
     recon = None
     if old is None and opts.geometry != "off":
-        recon = _reconstruction(photo_set, prior, opts.seed, bar)
+        recon = _reconstruction(photo_set, prior, opts.seed, bar, auto)
     complete = recon is not None and all(k in recon.rotations for k in range(len(photo_set)))
     if recon is not None and (opts.geometry == "only" or complete):
         # the geometry placed every photo (or was asked for alone): no model, no torch
@@ -288,7 +294,6 @@ def _write_html(cams: Cameras, out: Path, scale: float | None, images_root: Path
     from relpose_cli.export.html import write_html
     from relpose_cli.export.json_io import read_image_boxes
     from relpose_cli.export.plots import load_thumbnails
-    from relpose_cli.log import logger
 
     if images_root is not None and not images_root.is_dir():
         raise RelposeError(f"--images-root {images_root} is not a folder")
@@ -375,18 +380,47 @@ def gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
     return {t: float(np.mean(errors < t)) for t in (15.0, 30.0)}  # strictly, as metrics.accuracy
 
 
-def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar):
-    """pycolmap's reconstruction of the photos: keypoints on the whole photos (on the object
-    only when the background stands still), the shared camera started at a known focal."""
-    from relpose_cli.data.folder import keypoint_region
+def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: bool):
+    """pycolmap's reconstruction of the photos: keypoints on the whole photos, on the object
+    only when the background stands still (`folder.keypoint_region`); the shared camera started
+    at a known focal. auto: the set still needs its automatic boxes, found beside the
+    reconstruction of the whole photos (a walk around, the usual capture; COLMAP's extraction
+    leaves a core idle while its last photos finish), which runs again on the objects only when
+    the boxes show a still background. Where the photos' masks leave the whole-photo mapping
+    short of some photos, it runs again inside the masks (COLMAP's pipeline with the set's
+    masks, the reference the battery holds it to) and the one registering more is kept."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from relpose_cli.data.folder import add_auto_boxes, keypoint_region
     from relpose_cli.inference.colmap_engine import reconstruct
 
     task = bar.add_task("COLMAP reconstruction", total=None)
     start = None  # one shared camera takes one focal: a known one when the photos agree on it
     if prior is not None and np.ptp(prior) <= 0.01 * np.median(prior):
         start = float(np.median(prior))
-    boxes, masks = keypoint_region(photo_set)
-    recon = reconstruct(photo_set.paths, photo_set.sizes, boxes, photo_set.orientations,
-                        seed=seed, masks=masks, focal=start, models=photo_set.camera_models)
+
+    def run(boxes=None, masks=None):
+        return reconstruct(photo_set.paths, photo_set.sizes, boxes, photo_set.orientations,
+                           seed=seed, masks=masks, focal=start, models=photo_set.camera_models)
+
+    if auto:
+        with ThreadPoolExecutor(1) as pool:
+            found = pool.submit(add_auto_boxes, photo_set)
+            recon = run()
+            found.result()
+        boxes, masks = keypoint_region(photo_set)
+        if boxes is not None:
+            recon = run(boxes, masks)
+    else:
+        boxes, masks = keypoint_region(photo_set)
+        recon = run(boxes, masks)
+        masked = [m for m in photo_set.mask_paths if m is not None]
+        if boxes is None and masked and len(recon.rotations) < len(photo_set):
+            inside = run(*keypoint_region(photo_set, still=True))
+            if len(inside.rotations) > len(recon.rotations):
+                logger.info("features inside the masks register %d photos, the whole photos "
+                            "%d: keeping the masks'", len(inside.rotations),
+                            len(recon.rotations))
+                recon = inside
     bar.update(task, total=1, completed=1)
     return recon

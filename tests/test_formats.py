@@ -65,6 +65,42 @@ def test_heic_orientation_focal_and_model_are_read_as_from_a_jpeg(tmp_path, suff
     assert camera_model(path) == "Apple iPhone 15"
 
 
+def _with_chunk_after_idat(png: bytes, kind: bytes, data: bytes) -> bytes:
+    """The PNG with one more chunk just before IEND (after the image data)."""
+    import struct
+    import zlib
+
+    end = png.rindex(b"IEND") - 4
+    chunk = struct.pack(">I", len(data)) + kind + data
+    return png[:end] + chunk + struct.pack(">I", zlib.crc32(kind + data)) + png[end:]
+
+
+def test_png_exif_is_read_without_decoding_the_pixels(tmp_path, monkeypatch):
+    """Pillow's getexif decodes a whole PNG to find an eXIf chunk after the image data; the
+    header is read from the chunks instead (before or after IDAT), once per file version."""
+    from PIL import ImageFile
+
+    stored = _smooth()
+    before, after = tmp_path / "before.png", tmp_path / "after.png"
+    Image.fromarray(stored).save(before, exif=_exif(6, 26, "Apple iPhone 15"))
+    Image.fromarray(stored).save(after)
+    after.write_bytes(_with_chunk_after_idat(after.read_bytes(), b"eXIf",
+                                             _exif(8, 26, "Apple iPhone 15")[6:]))
+    decoded = []
+    original = ImageFile.ImageFile.load
+    monkeypatch.setattr(ImageFile.ImageFile, "load",
+                        lambda self: decoded.append(self) or original(self))
+    for path, orientation in ((before, 6), (after, 8)):
+        assert image_info(path) == (64, 96, orientation)
+        focal = 26 * math.hypot(64, 96) / math.hypot(36, 24)
+        assert exif_focal(path, 64, 96) == pytest.approx(focal)
+        assert camera_model(path) == "Apple iPhone 15"
+    assert decoded == []
+    assert read_image(after).shape == (96, 64, 3)  # and Pillow itself agrees, decoding it
+    Image.fromarray(stored).save(after)  # a new version of the file: read again
+    assert image_info(after) == (96, 64, 1)
+
+
 def test_the_folder_lists_every_readable_kind(tmp_path):
     kinds = [".jpg", ".png", ".webp", ".tif", ".tiff"]
     kinds += [".heic"] if heif_available() else []

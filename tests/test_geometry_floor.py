@@ -142,3 +142,66 @@ def test_choose_keeps_the_most_registered_then_shared_then_incremental():
                  "global/per-image": 4}) == "global/per-image"
     assert kept({"incremental": 2, "global": 4, "incremental/per-image": 4,
                  "global/per-image": 4}) == "global"
+
+
+def _region_calls(tmp_path, monkeypatch, registered, masks: bool, still: bool):
+    """api._reconstruction on a 4-photo set with a fake reconstruction registering
+    `registered(boxes, masks)` photos -> (the region of each call, the kept count)."""
+    from PIL import Image
+
+    from relpose_cli.data import background, folder
+    from relpose_cli.data.folder import load_photo_set
+    from relpose_cli.progress import progress
+
+    (tmp_path / "images").mkdir(parents=True)
+    for k in range(4):
+        Image.new("RGB", (64, 48), (40 * k, 90, 160)).save(tmp_path / "images" / f"{k}.png")
+        if masks:
+            (tmp_path / "masks").mkdir(exist_ok=True)
+            mask = np.zeros((48, 64), np.uint8)
+            mask[10:40, 16:48] = 255
+            Image.fromarray(mask).save(tmp_path / "masks" / f"{k}.png")
+    calls = []
+
+    def fake(paths, sizes, boxes=None, orientations=None, seed=0, masks=None, **_):
+        calls.append(("masks" if masks else "boxes" if boxes else "whole"))
+        n = registered(boxes, masks)
+        return colmap_engine.Reconstruction({k: np.eye(3) for k in range(n)})
+
+    monkeypatch.setattr(colmap_engine, "reconstruct", fake)
+    monkeypatch.setattr(background, "still_background", lambda *a: still)
+    monkeypatch.setattr(folder, "auto_boxes", lambda paths: ([(8.0, 6.0, 56.0, 42.0)] * 4,
+                                                             ["auto"] * 4))
+    photo_set = load_photo_set(tmp_path, box="whole")
+    with progress(quiet=True) as bar:
+        recon = api._reconstruction(photo_set, None, 0, bar, auto=not masks)
+    return calls, len(recon.rotations), photo_set
+
+
+def test_a_walk_around_short_of_photos_tries_the_masks_and_keeps_the_larger(tmp_path,
+                                                                             monkeypatch):
+    """The floor's reference takes the set's masks: where the whole photos leave photos out,
+    the features inside the masks are tried too, and the one registering more is kept."""
+    calls, kept, _ = _region_calls(tmp_path / "a", monkeypatch,
+                                   lambda b, m: 4 if m else 2, masks=True, still=False)
+    assert calls == ["whole", "masks"] and kept == 4
+    calls, kept, _ = _region_calls(tmp_path / "b", monkeypatch,
+                                   lambda b, m: 1 if m else 3, masks=True, still=False)
+    assert calls == ["whole", "masks"] and kept == 3
+    calls, _, _ = _region_calls(tmp_path / "c", monkeypatch, lambda b, m: 4, masks=True,
+                                still=False)
+    assert calls == ["whole"]  # every photo placed: nothing more to try
+    calls, _, _ = _region_calls(tmp_path / "d", monkeypatch, lambda b, m: 2, masks=True,
+                                still=True)
+    assert calls == ["masks"]  # a turntable: the objects only, from the start
+
+
+def test_automatic_boxes_come_beside_the_whole_photo_reconstruction(tmp_path, monkeypatch):
+    """Without boxes or masks the boxes are found while the whole photos are reconstructed;
+    a still background found with them reconstructs again on the objects only."""
+    calls, _, photo_set = _region_calls(tmp_path / "a", monkeypatch, lambda b, m: 4,
+                                        masks=False, still=False)
+    assert calls == ["whole"] and photo_set.box_sources == ["auto"] * 4
+    calls, _, _ = _region_calls(tmp_path / "b", monkeypatch, lambda b, m: 4, masks=False,
+                                still=True)
+    assert calls == ["whole", "boxes"]

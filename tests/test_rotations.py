@@ -75,3 +75,22 @@ def test_look_at_points_camera_at_target_with_world_up_up():
     up_in_cam = R @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
     assert (up_in_cam[:, 1] < 0).all()  # world up points to image -Y (up on screen)
     assert torch.allclose(torch.linalg.det(R), torch.ones(2, dtype=R.dtype))
+
+
+def test_numpy_conversions_match_scipy(R):
+    """The torch-free, scipy-free conversions of the geometry-only steps (COLMAP quaternions,
+    the solve table's yaw / pitch / roll)."""
+    from relpose_cli.geometry import rotations_np
+
+    M = R.numpy()
+    special = np.stack([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]),
+                        np.diag([-1.0, -1, 1])])
+    for mats in (M, special):
+        q = rotations_np.matrix_to_quaternion(mats)
+        ref = Rotation.from_matrix(mats).as_quat(scalar_first=True)
+        ref[ref[:, 0] < 0] *= -1
+        same = np.minimum(np.abs(q - ref).max(1), np.abs(q + ref).max(1))  # w = 0: either sign
+        assert same.max() < 1e-12
+        np.testing.assert_allclose(rotations_np.quaternion_to_matrix(q), mats, atol=1e-12)
+    np.testing.assert_allclose(rotations_np.yaw_pitch_roll(M),
+                               Rotation.from_matrix(M).as_euler("YXZ", degrees=True), atol=1e-9)

@@ -26,12 +26,10 @@ def _check_parent(path: Path | None, what: str) -> None:
 
 
 def _report(cams, acc: dict[float, float] | None, focal_source: str) -> None:
-    from scipy.spatial.transform import Rotation
-
     from relpose_cli.geometry.cameras import DEFAULT_FOV_DEG
+    from relpose_cli.geometry.rotations_np import yaw_pitch_roll
 
-    # R = Ry(yaw) Rx(pitch) Rz(roll): intrinsic Y-X-Z, as geometry.rotations.euler_yaw_pitch_roll
-    ypr = Rotation.from_matrix(np.asarray(cams.R, np.float64)).as_euler("YXZ", degrees=True)
+    ypr = yaw_pitch_roll(cams.R)  # R = Ry(yaw) Rx(pitch) Rz(roll)
     table = Table(title="Recovered rotations (degrees, OpenCV R_cam_from_world; camera 0 = I)")
     for col in ("camera", "image", "yaw", "pitch", "roll", "confidence"):
         table.add_column(col, justify="left" if col == "image" else "right")

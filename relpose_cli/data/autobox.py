@@ -23,6 +23,7 @@ every box in `relpose_cli.data.images`.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -79,9 +80,18 @@ def check_mode(mode: str) -> str:
 
 def read_small(path: str | Path, side: int = WORK_SIDE) -> SmallImage:
     """Read a photo as displayed (EXIF applied, alpha on white) at about `side` px on its longer
-    side. JPEGs are decoded at reduced scale (Pillow `draft`), which is most of the speed."""
+    side. JPEGs are decoded at reduced scale (Pillow `draft`), which is most of the speed. Each
+    file version is decoded once per size (the boxes and `background.still_background` both
+    look at the same small copies); every caller gets its own array."""
     path = Path(path)
     width, height, _ = image_info(path)  # displayed size; RelposeError if unreadable
+    st = path.stat()
+    small = _read_small(str(path.resolve()), st.st_mtime_ns, st.st_size, side)
+    return SmallImage(small.pixels.copy(), int(width), int(height))
+
+
+@functools.lru_cache(maxsize=1024)
+def _read_small(path: str, mtime_ns: int, size: int, side: int) -> SmallImage:
     try:
         with Image.open(path) as im:
             scale = side / max(im.size)
@@ -96,7 +106,7 @@ def read_small(path: str | Path, side: int = WORK_SIDE) -> SmallImage:
         raise unreadable(path, e) from None
     small = Image.fromarray(_to_rgb8(small))
     small.thumbnail((side, side), Image.Resampling.BILINEAR)
-    return SmallImage(np.asarray(small, dtype=np.uint8).copy(), int(width), int(height))
+    return SmallImage(np.asarray(small, dtype=np.uint8), 0, 0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -8,7 +8,10 @@ help: on `posed/gold_cape` (N = 20) geometry inside the crop boxes reached Acc@3
 background").
 The test: the normalised cross-correlation of two photos' grey 64-px copies over the pixels
 outside both object boxes, median over all pairs. It was 1.00 on still-background renders and
-0.01–0.69 on the walk-around sets (gold_cape, the CO3D frames).
+0.01–0.69 on the walk-around sets (gold_cape, the CO3D frames); on the battery's renders
+(bench/captures.py) 0.998–1.000 for the turntable and up to 0.94 for walk-arounds whose photos
+are consecutive frames a few degrees apart, where the first threshold (0.9) took a walk-around
+for a turntable.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 SIDE = 64  # working size of the grey copies
-STILL_NCC = 0.9  # median correlation above this: the background stands still
+STILL_NCC = 0.97  # median correlation above this: the background stands still
 MIN_PIXELS = 64  # fewer common background pixels than this: a pair says nothing
 
 
@@ -28,7 +31,7 @@ def _grey(path: Path) -> np.ndarray:
 
     from relpose_cli.data.autobox import read_small
 
-    small = read_small(path, 2 * SIDE)
+    small = read_small(path)  # the copy the automatic boxes read (decoded once)
     img = Image.fromarray(small.pixels).convert("L").resize((SIDE, SIDE), Image.Resampling.BILINEAR)
     return np.asarray(img, np.float64)
 

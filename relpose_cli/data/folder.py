@@ -372,17 +372,25 @@ def load_photo_set(
         boxes = _mask_boxes(mask_paths, names, sizes, orients)
         logger.info("boxes from masks in %s", masks)
         sources = ["masks"] * len(paths)
-    elif box == "auto":
-        boxes, sources = auto_boxes(paths)
-        boxes = [None if b is None else check_box(b, w, h, n)
-                 for b, (w, h), n in zip(boxes, sizes, names, strict=True)]
-        logger.info("automatic boxes for %d of %d photos", sources.count("auto"), len(paths))
 
     gt_path = root / GT_FILE
     gt = read_gt(gt_path, names) if gt_path.is_file() else None
-    return PhotoSet(root=root, paths=paths, names=names, boxes=boxes, gt=gt, sizes=sizes,
-                    orientations=orients, box_sources=sources, mask_paths=mask_paths,
-                    camera_models=[camera_model(p) for p in paths])
+    photo_set = PhotoSet(root=root, paths=paths, names=names, boxes=boxes, gt=gt, sizes=sizes,
+                         orientations=orients, box_sources=sources, mask_paths=mask_paths,
+                         camera_models=[camera_model(p) for p in paths])
+    if box == "auto" and boxes is None:
+        add_auto_boxes(photo_set)
+    return photo_set
+
+
+def add_auto_boxes(photo_set: PhotoSet) -> None:
+    """Give a photo set without boxes the automatic ones (`autobox.auto_boxes`), in place."""
+    boxes, sources = auto_boxes(photo_set.paths)
+    photo_set.boxes = [None if b is None else check_box(b, w, h, n)
+                       for b, (w, h), n in zip(boxes, photo_set.sizes, photo_set.names,
+                                               strict=True)]
+    photo_set.box_sources = sources
+    logger.info("automatic boxes for %d of %d photos", sources.count("auto"), len(photo_set))
 
 
 def load_crops(photo_set: PhotoSet, size: int, scale: float = CROP_SCALE) -> list[Crop]:
@@ -435,7 +443,7 @@ def crop_boxes(photo_set: PhotoSet, scale: float = CROP_SCALE) -> list[Box | Non
                                     strict=True)]
 
 
-def keypoint_region(photo_set: PhotoSet
+def keypoint_region(photo_set: PhotoSet, still: bool = False
                     ) -> tuple[list[Box | None] | None, list[Path | None] | None]:
     """Where COLMAP looks for keypoints: (boxes, masks) for `colmap_engine.reconstruct`.
 
@@ -444,13 +452,17 @@ def keypoint_region(photo_set: PhotoSet
     frames) it registered as many images as the object boxes or more, one more CO3D draw
     (docs/experiments.md). When the background stands still (`background.still_background`:
     a turntable, where features off the object give the room's rotation) the object only: its
-    masks where the set has them (None for photos without one), and each crop's square box."""
+    masks where the set has them (None for photos without one), and each crop's square box.
+    still: the object's region whatever the background does."""
     from relpose_cli.data.background import still_background
 
     boxes = crop_boxes(photo_set)
-    if boxes is None or not still_background(photo_set.paths, photo_set.sizes, photo_set.boxes):
+    if boxes is None:
         return None, None
-    logger.info("the background stands still (a turntable): features on the object only")
+    if not still:
+        if not still_background(photo_set.paths, photo_set.sizes, photo_set.boxes):
+            return None, None
+        logger.info("the background stands still (a turntable): features on the object only")
     has_masks = photo_set.mask_paths and any(m is not None for m in photo_set.mask_paths)
     return boxes, (list(photo_set.mask_paths) if has_masks else None)
 

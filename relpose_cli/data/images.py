@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -126,16 +127,87 @@ def _open(path: str | Path, reduce: float | None = None) -> Image.Image:
     return im
 
 
+def _png_exif(path: str | Path) -> bytes | None:
+    """The eXIf chunk of a PNG file, found by walking its chunk headers (no pixel decoding)."""
+    with open(path, "rb") as f:
+        if f.read(8) != b"\x89PNG\r\n\x1a\n":
+            return None
+        while len(head := f.read(8)) == 8:
+            length, kind = struct.unpack(">I4s", head)
+            if kind == b"eXIf":
+                return f.read(length)
+            if kind == b"IEND":
+                return None
+            f.seek(length + 4, 1)  # the chunk's data and its CRC
+    return None
+
+
+def _exif_of(im: Image.Image) -> Image.Exif:
+    """An opened image's EXIF block without decoding its pixels: Pillow's `getexif` decodes a
+    whole PNG to look for an eXIf chunk after the image data (about 20 ms a 540x960 photo, six
+    times over per photo in a solve), so a PNG's chunks are walked instead."""
+    if im.format == "PNG" and "exif" not in im.info and getattr(im, "filename", ""):
+        exif = Image.Exif()
+        data = _png_exif(im.filename)
+        if data:
+            exif.load(data)
+        return exif
+    return im.getexif()
+
+
 def exif_orientation(im: Image.Image) -> int:
     """The EXIF orientation tag (1..8; 1 = as stored) of an opened image."""
     try:
-        value = int(im.getexif().get(EXIF_ORIENTATION_TAG, 1))
+        value = int(_exif_of(im).get(EXIF_ORIENTATION_TAG, 1))
     except Exception:  # malformed EXIF blocks must not stop us reading the pixels
         return 1
     return value if 1 <= value <= 8 else 1
 
 
 EXIF_FOCAL_35MM_TAG = 41989  # FocalLengthIn35mmFilm, in the Exif IFD
+EXIF_MAKE_TAG, EXIF_MODEL_TAG = 0x010F, 0x0110
+
+
+@dataclass(frozen=True)
+class Header:
+    """What a photo's header says: its displayed size, EXIF orientation and EXIF tags (the
+    first IFD merged with the Exif IFD; empty when it has none or they are malformed)."""
+
+    width: int
+    height: int
+    orientation: int
+    tags: Mapping[int, object]
+
+
+def photo_header(path: str | Path) -> Header:
+    """The `Header` of a photo, read once per file version (a solve asks for each photo's size,
+    orientation, focal and camera model at different steps). RelposeError if unreadable."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        raise RelposeError(f"image not found: {path}") from None
+    return _header(str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=4096)
+def _header(path: str, mtime_ns: int, size: int) -> Header:
+    _plugins_for(path)
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            orient = exif_orientation(im)
+            try:
+                exif = _exif_of(im)
+                tags = dict(exif)
+                tags.update(exif.get_ifd(0x8769))  # the Exif IFD holds FocalLengthIn35mmFilm
+            except Exception:  # malformed EXIF: no tags
+                tags = {}
+    except UNREADABLE as e:
+        raise unreadable(path, e) from None
+    if orient in (5, 6, 7, 8):
+        w, h = h, w
+    return Header(w, h, orient, tags)
 
 
 def focal_from_exif(exif: Mapping[int, object] | None, width: int, height: int) -> float | None:
@@ -158,47 +230,27 @@ def focal_from_exif(exif: Mapping[int, object] | None, width: int, height: int) 
 
 def exif_focal(path: str | Path, width: int, height: int) -> float | None:
     """Focal length in pixels of the displayed width x height photo from its EXIF, else None."""
-    _plugins_for(path)
     try:
-        with Image.open(path) as im:
-            exif = im.getexif()
-            tags = dict(exif)
-            tags.update(exif.get_ifd(0x8769))  # the Exif IFD holds FocalLengthIn35mmFilm
-    except Exception:  # unreadable or malformed EXIF: no focal from it
+        return focal_from_exif(photo_header(path).tags, width, height)
+    except RelposeError:  # unreadable: no focal from it
         return None
-    return focal_from_exif(tags, width, height)
-
-
-EXIF_MAKE_TAG, EXIF_MODEL_TAG = 0x010F, 0x0110
 
 
 def camera_model(path: str | Path) -> str:
     """The EXIF "Make Model" of the camera that took a photo ("" when it has none), so photos
     from two phones get a camera each in the geometry."""
-    _plugins_for(path)
     try:
-        with Image.open(path) as im:
-            exif = im.getexif()
-            parts = [str(exif.get(tag, "")).strip("\x00 ") for tag in (EXIF_MAKE_TAG,
-                                                                        EXIF_MODEL_TAG)]
-    except Exception:  # unreadable or malformed EXIF: no model
+        tags = photo_header(path).tags
+    except RelposeError:  # unreadable: no model
         return ""
+    parts = [str(tags.get(tag, "")).strip("\x00 ") for tag in (EXIF_MAKE_TAG, EXIF_MODEL_TAG)]
     return " ".join(p for p in parts if p)
 
 
 def image_info(path: str | Path) -> tuple[int, int, int]:
     """(displayed width, displayed height, EXIF orientation) from the header only (cheap)."""
-    path = Path(path)
-    _plugins_for(path)
-    try:
-        with Image.open(path) as im:
-            w, h = im.size
-            orient = exif_orientation(im)
-    except UNREADABLE as e:
-        raise unreadable(path, e) from None
-    if orient in (5, 6, 7, 8):
-        w, h = h, w
-    return w, h, orient
+    head = photo_header(path)
+    return head.width, head.height, head.orientation
 
 
 def _to_rgb8(im: Image.Image) -> np.ndarray:

@@ -21,21 +21,19 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from relpose_cli.errors import RelposeError
 from relpose_cli.export.points import Points, points3d_text
 from relpose_cli.geometry.cameras import Cameras
+from relpose_cli.geometry.rotations_np import matrix_to_quaternion, quaternion_to_matrix
 from relpose_cli.log import logger
 
 MODEL_FILES = ("cameras", "images", "points3D")
 
 
 def _quaternions(R: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) -> (N, 4) unit quaternions, scalar first, w >= 0 (scipy, no torch)."""
-    q = np.roll(Rotation.from_matrix(np.asarray(R, np.float64)).as_quat(), 1, axis=1)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    return np.where(q[:, :1] < 0, -q, q)
+    """(N, 3, 3) -> (N, 4) unit quaternions, scalar first, w >= 0 (numpy: no torch, no scipy)."""
+    return matrix_to_quaternion(R)
 
 
 def _fmt(x: float) -> str:
@@ -268,7 +266,7 @@ def _read_text_model(folder: Path) -> Cameras:
         raise RelposeError(f"{path} lists no images")
     rows.sort(key=lambda r: r[0])
     q = np.array([r[1][:4] for r in rows], np.float64)  # w, x, y, z
-    R = Rotation.from_quat(np.roll(q, -1, axis=1)).as_matrix()
+    R = quaternion_to_matrix(q)
     t = np.array([r[1][4:] for r in rows])
     w = np.array([cams[r[2]][0] for r in rows])
     h = np.array([cams[r[2]][1] for r in rows])

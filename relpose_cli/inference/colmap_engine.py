@@ -21,6 +21,7 @@ one warning line and an empty result, never an error.
 from __future__ import annotations
 
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,10 +34,11 @@ from relpose_cli.inference.colmap_images import (
     camera_groups,
     camera_mode,
     copy_matched,
+    import_in_order,
     scale_focal,
     stage_images,
 )
-from relpose_cli.inference.sparse_model import colour_points, sparse_from_pycolmap
+from relpose_cli.inference.sparse_model import sparse_from_pycolmap
 from relpose_cli.log import logger
 
 MAPPERS = ("incremental", "global")
@@ -318,24 +320,25 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
         calibration = Calibration()
         try:
             per_image = pycolmap.CameraMode.PER_IMAGE
-            # images get their database ids here, in `names` order: the extractor's threads
-            # would number them as they finish, and the mappers' results depend on the ids
-            pycolmap.Database.open(apart).close()
-            pycolmap.import_images(apart, images, camera_mode=per_image, image_names=names,
-                                   options=reader)
-            pycolmap.extract_features(apart, images, image_names=names, camera_mode=per_image,
-                                      reader_options=reader, extraction_options=extraction,
-                                      device=pycolmap.Device.cpu)
-            verification = pycolmap.TwoViewGeometryOptions()
-            verification.ransac.random_seed = seed  # its default (-1) draws a new seed per run
-            # matched and verified with a camera per image, as COLMAP's defaults do: with one
-            # shared camera fewer pairs verified (5 of 10 against 9 on a 5-view walk-around)
-            pycolmap.match_exhaustive(apart, verification_options=verification,
-                                      device=pycolmap.Device.cpu)
-            if len(set(groups)) < len(groups):  # the photos' shared cameras, for mapping
-                db = tmp_path / "shared.db"
-                copy_matched(pycolmap, apart, db, images, names, reader,
-                             camera_mode(pycolmap, groups))
+            import_in_order(pycolmap, apart, images, names, reader, per_image)
+            with ThreadPoolExecutor(1) as pool:
+                if len(set(groups)) < len(groups):  # the photos' shared cameras, for mapping:
+                    db = tmp_path / "shared.db"  # imported while a core is idle in extraction
+                    shared_import = pool.submit(import_in_order, pycolmap, db, images, names,
+                                                reader, camera_mode(pycolmap, groups))
+                pycolmap.extract_features(apart, images, image_names=names,
+                                          camera_mode=per_image, reader_options=reader,
+                                          extraction_options=extraction,
+                                          device=pycolmap.Device.cpu)
+                verification = pycolmap.TwoViewGeometryOptions()
+                verification.ransac.random_seed = seed  # its default (-1): a new seed a run
+                # matched and verified with a camera per image, as COLMAP's defaults do: with
+                # one shared camera fewer pairs verified (5 of 10 against 9 on a 5-view walk)
+                pycolmap.match_exhaustive(apart, verification_options=verification,
+                                          device=pycolmap.Device.cpu)
+                if db != apart:
+                    shared_import.result()
+                    copy_matched(pycolmap, apart, db)
             if focal is None and shared:
                 calibration = calibrate(pycolmap, db, seed=seed)
             index = {n: k for k, n in enumerate(names)}
@@ -346,9 +349,10 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
             best, model = choose(results)
             if model is not None and KEEP_MODEL:
                 try:
+                    # the points keep the mapper's colours (COLMAP averages each point's
+                    # pixels in the images it reads: the photos, or copies of at most 1000 px)
                     best.sparse = sparse_from_pycolmap(model, None, index, paths,
                                                        staged.scales)
-                    colour_points(best.sparse, paths)
                 except Exception as e:  # noqa: BLE001 - the cameras stand without the model
                     logger.warning("cannot keep the reconstruction's points (%s)", e)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError / ValueError

@@ -130,14 +130,20 @@ def scale_focal(focal: float | None, scale: tuple[float, float]) -> float | None
     return float(focal) * (scale[0] + scale[1]) / 2
 
 
-def copy_matched(pycolmap, database: Path, target: Path, images: Path, names: Sequence[str],
-                 reader, mode) -> None:
-    """target: a copy of the matched `database` (keypoints, descriptors, matches, two-view
-    geometries) with the cameras of COLMAP's camera `mode` (`camera_mode`). Images are
-    imported in `names` order, so their ids, and with them the pairs, are the same."""
-    pycolmap.Database.open(target).close()
-    pycolmap.import_images(target, images, camera_mode=mode, image_names=list(names),
+def import_in_order(pycolmap, database: Path, images: Path, names: Sequence[str], reader,
+                    mode) -> None:
+    """A new `database` with the images `names` and the cameras of COLMAP's camera `mode`,
+    the images numbered in `names` order (the extractor's threads number them as they finish,
+    and the mappers' results depend on the ids)."""
+    pycolmap.Database.open(database).close()
+    pycolmap.import_images(database, images, camera_mode=mode, image_names=list(names),
                            options=reader)
+
+
+def copy_matched(pycolmap, database: Path, target: Path) -> None:
+    """Copy the matched `database`'s keypoints, descriptors, matches and two-view geometries
+    into `target`, the same images imported with other cameras (`import_in_order`), so with
+    the same ids and pairs."""
     src, out = pycolmap.Database.open(database), pycolmap.Database.open(target)
     try:
         ids = {im.name: im.image_id for im in out.read_all_images()}

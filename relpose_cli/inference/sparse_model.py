@@ -19,7 +19,6 @@ import numpy as np
 from relpose_cli.errors import RelposeError
 
 SUFFIX = ".sparse"
-COLOUR_SIDE = 1000  # points are coloured from the photos decoded at about this long side
 
 
 @dataclass
@@ -102,31 +101,6 @@ def sparse_from_pycolmap(rec, images_dir: Path | None, index: dict[str, int],
         out.points[int(pid)] = (np.asarray(pt.xyz, np.float64),
                                 np.asarray(pt.color, np.uint8), float(pt.error), track)
     return out
-
-
-def colour_points(model: SparseModel, paths: Sequence[Path]) -> None:
-    """Give every 3D point the mean colour of the photo pixels it is seen at (in place), the
-    photos decoded at about COLOUR_SIDE px (JPEG draft mode): a 12 MP photo is not decoded in
-    full again. paths: the photos, found by their names."""
-    from relpose_cli.data.images import read_image
-
-    by_name = {Path(p).name: Path(p) for p in paths}
-    sums: dict[int, np.ndarray] = {}
-    counts: dict[int, int] = {}
-    for im in model.images:
-        w, h = im.camera[1], im.camera[2]
-        img = read_image(by_name[im.name], min(1.0, COLOUR_SIDE / max(w, h)))
-        fx, fy = img.shape[1] / w, img.shape[0] / h
-        seen = im.point3D >= 0
-        cols = np.clip((im.xy[seen, 0] * fx).astype(int), 0, img.shape[1] - 1)
-        rows = np.clip((im.xy[seen, 1] * fy).astype(int), 0, img.shape[0] - 1)
-        for pid, rgb in zip(im.point3D[seen], img[rows, cols].astype(np.float64), strict=True):
-            sums[int(pid)] = sums.get(int(pid), 0.0) + rgb
-            counts[int(pid)] = counts.get(int(pid), 0) + 1
-    for pid, (xyz, _, err, track) in model.points.items():
-        if pid in sums:
-            rgb = np.round(sums[pid] / counts[pid]).clip(0, 255).astype(np.uint8)
-            model.points[pid] = (xyz, rgb, err, track)
 
 
 def sparse_path(cameras_json: str | Path) -> Path:
