@@ -380,6 +380,20 @@ def gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
     return {t: float(np.mean(errors < t)) for t in (15.0, 30.0)}  # strictly, as metrics.accuracy
 
 
+def _idle_priority(fn, *args):
+    """fn(*args) on this thread at the lowest CPU priority (Linux sets it per thread), so it
+    takes the cores COLMAP leaves idle (the end of extraction, the one-thread mappers) rather
+    than slowing COLMAP's own threads down."""
+    import os
+    import threading
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):  # not Linux: the usual priority
+        pass
+    return fn(*args)
+
+
 def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: bool):
     """pycolmap's reconstruction of the photos: keypoints on the whole photos, on the object
     only when the background stands still (`folder.keypoint_region`); the shared camera started
@@ -405,7 +419,7 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: b
 
     if auto:
         with ThreadPoolExecutor(1) as pool:
-            found = pool.submit(add_auto_boxes, photo_set)
+            found = pool.submit(_idle_priority, add_auto_boxes, photo_set)
             recon = run()
             found.result()
         boxes, masks = keypoint_region(photo_set)
