@@ -164,7 +164,7 @@ def _region_calls(tmp_path, monkeypatch, registered, masks: bool, still: bool):
     calls = []
 
     def fake(paths, sizes, boxes=None, orientations=None, seed=0, masks=None, **_):
-        calls.append(("masks" if masks else "boxes" if boxes else "whole"))
+        calls.append("masks" if masks else "boxes" if boxes else "whole")
         n = registered(boxes, masks)
         return colmap_engine.Reconstruction({k: np.eye(3) for k in range(n)})
 
