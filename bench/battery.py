@@ -4,6 +4,7 @@ on captures shot the ways people shoot them.
     python bench/battery.py render /tmp/battery            # the rendered captures (~3 min)
     python bench/battery.py run SET ... --jsonl rows.jsonl [--ns 3,5,10,20] [--draws 4]
     python bench/battery.py report rows.jsonl ...
+    python bench/battery.py again SET N DRAW [--runs 6]   # does the reference repeat there?
 
 A SET is a folder (images/, cameras_gt.json, optional masks/), optionally `@PX` (a copy with
 the long side at PX pixels, made once under --cache), `:nomask` (the masks left out) and
@@ -272,6 +273,26 @@ def run(args) -> None:
                               flush=True)
 
 
+def again(args) -> None:
+    """The reference pipeline `--runs` times on one draw: whether its registrations repeat (its
+    extractor numbers the images as its threads finish, and the mappers depend on the ids)."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 3
+    label, root, masks = parse_set(args.set, args.cache)
+    src = load_photo_set(root, box="whole")
+    idx = dict(draws(len(src), args.n, 4, 0))[args.draw]
+    names = [src.names[int(k)] for k in idx]
+    R_gt = np.stack([src.gt[m].R for m in names])
+    counts = []
+    for _ in range(args.runs):
+        with tempfile.TemporaryDirectory(prefix="relpose-battery-") as tmp:
+            link_draw(root, names, masks, Path(tmp) / "set")
+            row = run_reference(Path(tmp) / "set", masks, R_gt, names)
+        counts.append((row["incremental"]["registered"], row["global"]["registered"]))
+    print(f"{label} N={args.n} {args.draw}: (incremental, global) registered per run {counts}")
+
+
 def write(path: Path, label: str, n: int, draw: str, method: str, row: dict) -> None:
     with path.open("a") as fh:
         fh.write(json.dumps({"set": label, "n": n, "draw": draw, "method": method, **row},
@@ -311,12 +332,19 @@ def report(files: list[Path]) -> None:
     by_n: dict[int, list[float]] = {}  # default - the better COLMAP mapper, per cell
     for s, n in cells:
         ds = sorted({d for s2, n2, d, _ in rows if (s2, n2) == (s, n)})
-        full = [d for d in ds if all((s, n, d, m) in rows for m in METHODS)]
+        # a cell's draws with the reference and the default rows; the learned rows may be
+        # missing where the learned model alone was too slow to run (N = 100), and the cell then
+        # has no learned column and is judged against COLMAP only
+        full = [d for d in ds if all((s, n, d, m) in rows for m in ("reference", "default"))]
         if not full:
             continue
         ref = [rows[(s, n, d, "reference")] for d in full]
         dft = [rows[(s, n, d, "default")] for d in full]
-        lrn = [rows[(s, n, d, "learned")] for d in full]
+        lrn = [rows[(s, n, d, "learned")] for d in full if (s, n, d, "learned") in rows]
+        if lrn and len(lrn) < len(full):
+            full = [d for d in full if (s, n, d, "learned") in rows]
+            ref = [rows[(s, n, d, "reference")] for d in full]
+            dft = [rows[(s, n, d, "default")] for d in full]
         for lr in lrn:
             for k in check:
                 check[k] += lr.get("check", {}).get(k, 0)
@@ -334,14 +362,17 @@ def report(files: list[Path]) -> None:
         if sum(v is not None for v in dense) * 2 > len(dense):
             floor = np.mean([v if v is not None else 0.0 for v in dense]) - 0.02
             rule = "COLMAP"
-        else:
+        elif lrn:
             floor = np.mean([lr["acc30"] for lr in lrn]) - 0.05
             rule = "learned"
+        else:
+            floor, rule = 0.0, "nothing: no learned rows"
         verdict = ("ok" if a_def >= floor else "SHORT") + f" (vs {rule})"
         if a_def < floor:
             short.append(f"{s} N={n}: default {100 * a_def:.0f} < {100 * floor:.0f} ({rule})")
         print(f"| {s} | {n} | {len(full)} | {mean_se(inc)} | {mean_se(glob)} | "
-              f"{mean_se([lr['acc30'] for lr in lrn])} | {mean_se([f['acc30'] for f in dft])}"
+              f"{mean_se([lr['acc30'] for lr in lrn]) if lrn else '–'} | "
+              f"{mean_se([f['acc30'] for f in dft])}"
               f" | {np.mean([r['incremental']['registered'] for r in ref]):.1f} / "
               f"{np.mean([r['global']['registered'] for r in ref]):.1f} / "
               f"{np.mean([f['kept'] for f in dft]):.1f} | {verdict} |")
@@ -383,6 +414,12 @@ def main() -> None:
     p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "relpose-battery")
     q = sub.add_parser("report", help="the tables from --jsonl rows")
     q.add_argument("files", type=Path, nargs="+")
+    a = sub.add_parser("again", help="the reference pipeline several times on one draw")
+    a.add_argument("set")
+    a.add_argument("n", type=int)
+    a.add_argument("draw", help='"uniform" or "random K"')
+    a.add_argument("--runs", type=int, default=6)
+    a.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "relpose-battery")
     args = ap.parse_args()
     if args.cmd == "render":
         from captures import render_all
@@ -392,6 +429,8 @@ def main() -> None:
         args.methods = [m for m in args.methods.split(",") if m]
         args.cache.mkdir(parents=True, exist_ok=True)
         run(args)
+    elif args.cmd == "again":
+        again(args)
     else:
         report(args.files)
 
