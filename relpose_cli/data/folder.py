@@ -378,12 +378,10 @@ def load_photo_set(
     photo_set = PhotoSet(root=root, paths=paths, names=names, boxes=boxes, gt=gt, sizes=sizes,
                          orientations=orients, box_sources=sources, mask_paths=mask_paths,
                          camera_models=[camera_model(p) for p in paths])
-    if box == "auto" and boxes is None:
-        add_auto_boxes(photo_set)
-    return photo_set
+    return add_auto_boxes(photo_set) if box == "auto" and boxes is None else photo_set
 
 
-def add_auto_boxes(photo_set: PhotoSet) -> None:
+def add_auto_boxes(photo_set: PhotoSet) -> PhotoSet:
     """Give a photo set without boxes the automatic ones (`autobox.auto_boxes`), in place."""
     boxes, sources = auto_boxes(photo_set.paths)
     photo_set.boxes = [None if b is None else check_box(b, w, h, n)
@@ -391,6 +389,7 @@ def add_auto_boxes(photo_set: PhotoSet) -> None:
                                                strict=True)]
     photo_set.box_sources = sources
     logger.info("automatic boxes for %d of %d photos", sources.count("auto"), len(photo_set))
+    return photo_set
 
 
 def load_crops(photo_set: PhotoSet, size: int, scale: float = CROP_SCALE) -> list[Crop]:
@@ -457,11 +456,10 @@ def keypoint_region(photo_set: PhotoSet, still: bool = False
     from relpose_cli.data.background import still_background
 
     boxes = crop_boxes(photo_set)
-    if boxes is None:
+    if boxes is None or not (still or still_background(photo_set.paths, photo_set.sizes,
+                                                       photo_set.boxes)):
         return None, None
     if not still:
-        if not still_background(photo_set.paths, photo_set.sizes, photo_set.boxes):
-            return None, None
         logger.info("the background stands still (a turntable): features on the object only")
     has_masks = photo_set.mask_paths and any(m is not None for m in photo_set.mask_paths)
     return boxes, (list(photo_set.mask_paths) if has_masks else None)
