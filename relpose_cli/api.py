@@ -428,7 +428,7 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: b
     else:
         boxes, masks = keypoint_region(photo_set)
         recon = run(boxes, masks)
-        masked = [m for m in photo_set.mask_paths if m is not None]
+        masked = any(m is not None for m in photo_set.mask_paths)
         if boxes is None and masked and len(recon.rotations) < len(photo_set):
             inside = run(*keypoint_region(photo_set, still=True))
             if len(inside.rotations) > len(recon.rotations):

@@ -155,11 +155,11 @@ def _exif_of(im: Image.Image) -> Image.Exif:
     return im.getexif()
 
 
-def exif_orientation(im: Image.Image) -> int:
-    """The EXIF orientation tag (1..8; 1 = as stored) of an opened image."""
+def _orientation(tags: Mapping[int, object]) -> int:
+    """The EXIF orientation tag (1..8; 1 = as stored, also for a malformed value)."""
     try:
-        value = int(_exif_of(im).get(EXIF_ORIENTATION_TAG, 1))
-    except Exception:  # malformed EXIF blocks must not stop us reading the pixels
+        value = int(tags.get(EXIF_ORIENTATION_TAG, 1))  # type: ignore[call-overload]
+    except (TypeError, ValueError, OverflowError):
         return 1
     return value if 1 <= value <= 8 else 1
 
@@ -196,15 +196,16 @@ def _header(path: str, mtime_ns: int, size: int) -> Header:
     try:
         with Image.open(path) as im:
             w, h = im.size
-            orient = exif_orientation(im)
+            first: dict = {}
             try:
                 exif = _exif_of(im)
-                tags = dict(exif)
-                tags.update(exif.get_ifd(0x8769))  # the Exif IFD holds FocalLengthIn35mmFilm
-            except Exception:  # malformed EXIF: no tags
+                first = dict(exif)
+                tags = {**first, **exif.get_ifd(0x8769)}  # the Exif IFD: FocalLengthIn35mmFilm
+            except Exception:  # malformed EXIF: no tags (the orientation if it was read)
                 tags = {}
     except UNREADABLE as e:
         raise unreadable(path, e) from None
+    orient = _orientation(first)
     if orient in (5, 6, 7, 8):
         w, h = h, w
     return Header(w, h, orient, tags)
