@@ -11,7 +11,10 @@ a fresh process, timed from start to exit:
   except SIFT on at most 1000 px: extraction, exhaustive matching, the incremental mapper;
   whole images, one camera per image; `eval.colmap_baseline.run_colmap_mappers`);
 - the floor: `python -c "import torch"`.
-Ratios are to COLMAP and to the torch import of the same round, so machines of different speed
+The package's modules are byte-compiled first, as `pip install` does (an editable install
+under PYTHONDONTWRITEBYTECODE, as on the development machine, compiles them at every start:
+~0.1 s, and the reference's script imports the package too). Ratios are to COLMAP and to the
+torch import of the same round, so machines of different speed
 compare; the load average is printed with each round, and each process's peak resident memory
 (its own, from wait4).
 """
@@ -19,6 +22,7 @@ compare; the load average is printed with each round, and each process's peak re
 from __future__ import annotations
 
 import argparse
+import compileall
 import os
 import statistics
 import subprocess
@@ -96,6 +100,9 @@ def main() -> None:
     extra = ["--weights", args.weights] if args.weights else []
     ns = [int(v) for v in args.n.split(",")] if args.n else [None]
     py = sys.executable
+    import relpose_cli
+
+    compileall.compile_dir(Path(relpose_cli.__file__).parent, quiet=1)
     print("| set | N | what | wall s (median) | range s | ÷ COLMAP | ÷ import torch | "
           "peak GB | load | result |")
     print("|---|---|---|---|---|---|---|---|---|---|")

@@ -185,7 +185,7 @@ def test_failing_reconstruction_is_one_warning_and_no_cameras(monkeypatch, caplo
     def broken(*args, **kwargs):
         raise RuntimeError("database is locked")
 
-    monkeypatch.setattr(pycolmap, "import_images", broken)
+    monkeypatch.setattr(pycolmap, "extract_features", broken)
     paths = _blank_photos(tmp_path, 3, 16)
     with caplog.at_level(logging.WARNING, logger="relpose"):
         rec = reconstruct(paths, [(16, 16)] * 3)

@@ -22,7 +22,6 @@ from relpose_cli.data.images import (
 )
 from relpose_cli.inference.colmap_images import (
     camera_groups,
-    camera_mode,
     copy_size,
     stage_images,
 )
@@ -226,14 +225,57 @@ def test_large_photos_are_handed_over_at_sift_size(tmp_path, monkeypatch):
 
 
 def test_one_camera_per_size_and_phone():
-    pycolmap = pytest.importorskip("pycolmap")
     sizes = [(40, 30)] * 3 + [(30, 40), (40, 30)]
     models = ["A x", "A x", "B y", "A x", "A x"]
     assert camera_groups(sizes, models) == [0, 0, 1, 2, 0]
     assert camera_groups(sizes) == [0, 0, 0, 1, 0]
-    assert camera_mode(pycolmap, [0, 0]) == pycolmap.CameraMode.SINGLE
-    assert camera_mode(pycolmap, [0, 1]) == pycolmap.CameraMode.PER_IMAGE
-    assert camera_mode(pycolmap, [0, 0, 1]) == pycolmap.CameraMode.PER_FOLDER
+
+
+def _database(pycolmap, path):
+    """Everything an import writes: cameras, rigs, frames, images."""
+    db = pycolmap.Database.open(path)
+    try:
+        return ([(c.camera_id, c.model, c.width, c.height, list(c.params),
+                  c.has_prior_focal_length) for c in db.read_all_cameras()],
+                [str(r) for r in db.read_all_rigs()], [str(f) for f in db.read_all_frames()],
+                [(i.image_id, i.name, i.camera_id) for i in db.read_all_images()])
+    finally:
+        db.close()
+
+
+@pytest.mark.parametrize("params", ["", "300,40,30,0"])
+def test_cameras_written_as_colmaps_import_makes_them(tmp_path, params):
+    """Without EXIF the cameras and images are written directly (no decode), with EXIF COLMAP
+    imports them; either way the database, and the shared cameras' one, are COLMAP's own."""
+    pycolmap = pytest.importorskip("pycolmap")
+    from relpose_cli.inference.colmap_images import import_in_order, share_cameras
+
+    for exif in (False, True):
+        folder = tmp_path / f"exif{exif}"
+        folder.mkdir()
+        names = []
+        for k in range(4):
+            ex = Image.Exif()
+            ex.get_ifd(0x8769)[0xA405] = 24 + 4 * k  # FocalLengthIn35mmFilm
+            Image.fromarray(np.roll(_smooth(60, 80), k, axis=1)).save(
+                folder / f"{k:03d}.jpg", **({"exif": ex} if exif else {}))
+            names.append(f"{k:03d}.jpg")
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "SIMPLE_RADIAL"
+        reader.camera_params = params
+        for label, mode, groups in (("apart", pycolmap.CameraMode.PER_IMAGE, [0, 1, 2, 3]),
+                                    ("one", pycolmap.CameraMode.SINGLE, [0, 0, 0, 0])):
+            theirs = tmp_path / f"{exif}-{label}-colmap.db"
+            pycolmap.Database.open(theirs).close()
+            pycolmap.import_images(theirs, folder, camera_mode=mode, image_names=names,
+                                   options=reader)
+            apart, ours = tmp_path / f"{exif}-{label}-apart.db", tmp_path / f"{exif}-{label}.db"
+            import_in_order(pycolmap, apart, folder, names, [(80, 60)] * 4, reader, exif)
+            share_cameras(pycolmap, apart, ours, groups)
+            assert _database(pycolmap, ours) == _database(pycolmap, theirs)
+        if exif and not params:  # the EXIF focal was read: each photo's own
+            focals = [c[4][0] for c in _database(pycolmap, apart)[0]]
+            assert len(set(focals)) == 4
 
 
 def test_groups_of_several_photos_get_a_folder_each(tmp_path):

@@ -119,8 +119,9 @@ def _list_images(folder: Path) -> list[Path]:
 
 
 def _check_duplicates(paths: list[Path]) -> None:
+    sizes = [p.stat().st_size for p in paths]  # only files of one size can hold the same image
     seen: dict[str, str] = {}
-    for p in paths:
+    for p in (p for p, n in zip(paths, sizes, strict=True) if sizes.count(n) > 1):
         digest = hashlib.sha1(p.read_bytes()).hexdigest()
         if digest in seen:
             raise RelposeError(f"the same image appears twice: {seen[digest]} and {p.name}")
@@ -345,11 +346,8 @@ def load_photo_set(
         raise RelposeError(f"{folder} has file names that differ only in case")
     _check_duplicates(paths)
     names = [p.name for p in paths]
-    sizes, orients = [], []
-    for p in paths:
-        w, h, o = image_info(p)
-        sizes.append((w, h))
-        orients.append(o)
+    infos = [image_info(p) for p in paths]
+    sizes, orients = [(w, h) for w, h, _ in infos], [o for _, _, o in infos]
 
     if auto and bboxes is None and masks is None:
         if (root / BBOX_FILE).is_file():

@@ -81,13 +81,14 @@ def heif_available() -> bool:
 
 @functools.cache
 def image_suffixes() -> tuple[str, ...]:
-    """The photo suffixes this installation reads (lower case, with the dot)."""
-    from PIL import features
+    """The photo suffixes this installation reads (lower case, with the dot). Whether the
+    plugins are installed is looked up, not imported: they load when such a file is opened."""
+    from importlib.util import find_spec
 
     out = BASE_SUFFIXES
-    if heif_available():
+    if find_spec("pillow_heif") is not None:
         out += HEIF_SUFFIXES
-    if features.check("avif"):
+    if find_spec("PIL._avif") is not None:  # Pillow's own AVIF decoder, where it was built
         out += AVIF_SUFFIXES
     return out
 

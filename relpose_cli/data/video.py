@@ -19,13 +19,16 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 
 from relpose_cli.errors import RelposeError
 from relpose_cli.io import atomic_path
 from relpose_cli.log import logger
+
+if TYPE_CHECKING:  # OpenCV is imported where a video is read, not by every command's start-up
+    import cv2
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".ts",
                   ".mts", ".m2ts", ".3gp", ".wmv", ".flv")
@@ -55,6 +58,7 @@ def default_frames_dir(video: str | Path, out: str | Path) -> Path:
 def sharpness(frame: np.ndarray) -> float:
     """Variance of the Laplacian of a (H, W, 3) BGR frame's grey copy SHARPNESS_SIDE px on the
     long side (higher: sharper)."""
+    import cv2
     grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
     h, w = grey.shape
     f = SHARPNESS_SIDE / max(h, w)
@@ -65,6 +69,7 @@ def sharpness(frame: np.ndarray) -> float:
 
 
 def _open(video: Path) -> cv2.VideoCapture:
+    import cv2
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
         cap.release()
@@ -117,6 +122,7 @@ def extract_frames(video: str | Path, n: int, out_dir: str | Path) -> list[Path]
     """Write n frames of `video` spread evenly over it, each the sharpest of its stretch, as
     JPEGs `frame_<index>.jpg` in `out_dir` (created if missing); returns their paths in frame
     order. RelposeError for an unreadable video, n < 3 or n above its frame count."""
+    import cv2
     video, out_dir = Path(video), Path(out_dir)
     if n < MIN_FRAMES:
         raise RelposeError(f"--frames must be at least {MIN_FRAMES}, got {n}")

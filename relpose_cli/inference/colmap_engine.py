@@ -22,20 +22,19 @@ from __future__ import annotations
 
 import tempfile
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from relpose_cli.data.images import MASK_THRESHOLD
+from relpose_cli.data.images import MASK_THRESHOLD, photo_header
 from relpose_cli.inference.colmap_images import (
     camera_groups,
-    camera_mode,
     copy_matched,
     import_in_order,
     scale_focal,
+    share_cameras,
     stage_images,
 )
 from relpose_cli.inference.sparse_model import sparse_from_pycolmap
@@ -319,26 +318,23 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
         db = apart
         calibration = Calibration()
         try:
-            per_image = pycolmap.CameraMode.PER_IMAGE
-            import_in_order(pycolmap, apart, images, names, reader, per_image)
-            with ThreadPoolExecutor(1) as pool:
-                if len(set(groups)) < len(groups):  # the photos' shared cameras, for mapping:
-                    db = tmp_path / "shared.db"  # imported while a core is idle in extraction
-                    shared_import = pool.submit(import_in_order, pycolmap, db, images, names,
-                                                reader, camera_mode(pycolmap, groups))
-                pycolmap.extract_features(apart, images, image_names=names,
-                                          camera_mode=per_image, reader_options=reader,
-                                          extraction_options=extraction,
-                                          device=pycolmap.Device.cpu)
-                verification = pycolmap.TwoViewGeometryOptions()
-                verification.ransac.random_seed = seed  # its default (-1): a new seed a run
-                # matched and verified with a camera per image, as COLMAP's defaults do: with
-                # one shared camera fewer pairs verified (5 of 10 against 9 on a 5-view walk)
-                pycolmap.match_exhaustive(apart, verification_options=verification,
-                                          device=pycolmap.Device.cpu)
-                if db != apart:
-                    shared_import.result()
-                    copy_matched(pycolmap, apart, db)
+            exif = any(photo_header(images / n).tags for n in names)
+            import_in_order(pycolmap, apart, images, names, staged.sizes, reader, exif)
+            if len(set(groups)) < len(groups):  # the photos' shared cameras, for mapping
+                db = tmp_path / "shared.db"
+                share_cameras(pycolmap, apart, db, groups)
+            pycolmap.extract_features(apart, images, image_names=names,
+                                      camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                                      reader_options=reader, extraction_options=extraction,
+                                      device=pycolmap.Device.cpu)
+            verification = pycolmap.TwoViewGeometryOptions()
+            verification.ransac.random_seed = seed  # its default (-1): a new seed a run
+            # matched and verified with a camera per image, as COLMAP's defaults do: with
+            # one shared camera fewer pairs verified (5 of 10 against 9 on a 5-view walk)
+            pycolmap.match_exhaustive(apart, verification_options=verification,
+                                      device=pycolmap.Device.cpu)
+            if db != apart:
+                copy_matched(pycolmap, apart, db)
             if focal is None and shared:
                 calibration = calibrate(pycolmap, db, seed=seed)
             index = {n: k for k, n in enumerate(names)}

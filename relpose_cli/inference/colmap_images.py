@@ -49,16 +49,6 @@ def camera_groups(sizes: Sequence[tuple[int, int]], models: Sequence[str] | None
     return out
 
 
-def camera_mode(pycolmap, groups: Sequence[int]):
-    """COLMAP's camera mode for the groups: SINGLE (one camera), PER_IMAGE (a camera each) or
-    PER_FOLDER (each group's photos in a sub-folder of their own)."""
-    if len(set(groups)) == 1:
-        return pycolmap.CameraMode.SINGLE
-    if len(set(groups)) == len(groups):
-        return pycolmap.CameraMode.PER_IMAGE
-    return pycolmap.CameraMode.PER_FOLDER
-
-
 def copy_size(size: tuple[int, int], max_side: int) -> tuple[int, int]:
     """(w, h) of a copy whose long side is `max_side` (the size itself when it is not larger)."""
     w, h = size
@@ -130,19 +120,75 @@ def scale_focal(focal: float | None, scale: tuple[float, float]) -> float | None
     return float(focal) * (scale[0] + scale[1]) / 2
 
 
-def import_in_order(pycolmap, database: Path, images: Path, names: Sequence[str], reader,
-                    mode) -> None:
-    """A new `database` with the images `names` and the cameras of COLMAP's camera `mode`,
-    the images numbered in `names` order (the extractor's threads number them as they finish,
-    and the mappers' results depend on the ids)."""
-    pycolmap.Database.open(database).close()
-    pycolmap.import_images(database, images, camera_mode=mode, image_names=list(names),
-                           options=reader)
+def import_in_order(pycolmap, database: Path, images: Path, names: Sequence[str],
+                    sizes: Sequence[tuple[int, int]], reader, exif: bool) -> None:
+    """A new `database` with the images `names` (staged (w, h) `sizes`) and a camera each,
+    numbered in `names` order (the extractor's threads number images as they finish, and the
+    mappers' results depend on the ids). COLMAP's own import decodes every photo for its size
+    and EXIF focal: it runs only where a photo has `exif`; without, the cameras it would make
+    (`default_camera`) are written directly."""
+    if exif:
+        pycolmap.Database.open(database).close()
+        pycolmap.import_images(database, images, camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                               image_names=list(names), options=reader)
+        return
+    cameras = [default_camera(pycolmap, w, h, reader.camera_params) for w, h in sizes]
+    write_images(pycolmap, database, names, cameras, range(len(names)))
+
+
+def default_camera(pycolmap, width: int, height: int, params: str = ""):
+    """The SIMPLE_RADIAL camera COLMAP's import makes for a photo without EXIF focal: focal
+    1.2 x the long side, no prior (or the reader's `camera_params`, a prior)."""
+    camera = pycolmap.Camera.create_from_model_id(
+        pycolmap.INVALID_CAMERA_ID, pycolmap.CameraModelId.SIMPLE_RADIAL,
+        1.2 * max(width, height), width, height)
+    camera.has_prior_focal_length = bool(params)
+    if params:
+        camera.params = [float(v) for v in params.split(",")]
+    return camera
+
+
+def write_images(pycolmap, database: Path, names: Sequence[str], cameras: Sequence,
+                 groups: Sequence[int]) -> None:
+    """A new `database` as COLMAP's import writes it: for each group the camera of its first
+    image (`cameras[i]`: image i's camera), a rig on it, then each image and its frame, in
+    `names` order."""
+    db = pycolmap.Database.open(database)
+    try:
+        written: dict[int, tuple] = {}
+        for name, camera, group in zip(names, cameras, groups, strict=True):
+            if group not in written:
+                camera = pycolmap.Camera(camera.todict())
+                camera.camera_id = db.write_camera(camera)
+                rig = pycolmap.Rig()
+                rig.add_ref_sensor(camera.sensor_id)
+                written[group] = (camera, db.write_rig(rig))
+            camera, rig_id = written[group]
+            image_id = db.write_image(pycolmap.Image(name=name, camera_id=camera.camera_id))
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            frame.add_data_id(pycolmap.data_t(camera.sensor_id, image_id))
+            db.write_frame(frame)
+    finally:
+        db.close()
+
+
+def share_cameras(pycolmap, database: Path, target: Path, groups: Sequence[int]) -> None:
+    """A new `target` with `database`'s images (a camera each), the photos of one group sharing
+    the camera of its first photo, as COLMAP's SINGLE / PER_FOLDER import makes it."""
+    db = pycolmap.Database.open(database)
+    try:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        images = sorted(db.read_all_images(), key=lambda im: im.image_id)
+    finally:
+        db.close()
+    write_images(pycolmap, target, [im.name for im in images],
+                 [cameras[im.camera_id] for im in images], groups)
 
 
 def copy_matched(pycolmap, database: Path, target: Path) -> None:
     """Copy the matched `database`'s keypoints, descriptors, matches and two-view geometries
-    into `target`, the same images imported with other cameras (`import_in_order`), so with
+    into `target`, the same images with other cameras (`share_cameras`), so with
     the same ids and pairs."""
     src, out = pycolmap.Database.open(database), pycolmap.Database.open(target)
     try:
