@@ -317,6 +317,12 @@ def mean_se(values: list[float]) -> str:
     return f"{100 * v.mean():.0f} ± {100 * v.std(ddof=1) / math.sqrt(len(v)):.0f}"
 
 
+def accs(rows: list[dict]) -> str:
+    """'Acc@30 (Acc@15)' of rows, each as mean ± standard error in %."""
+    return (f"{mean_se([r['acc30'] for r in rows])} "
+            f"({mean_se([r['acc15'] for r in rows])})")
+
+
 def report(files: list[Path]) -> None:
     rows: dict = {}
     for path in files:
@@ -324,10 +330,11 @@ def report(files: list[Path]) -> None:
             d = json.loads(line)
             rows[(d["set"], d["n"], d["draw"], d["method"])] = d
     cells = sorted({(s, n) for s, n, _, _ in rows}, key=lambda c: (c[0], c[1]))
-    print("Acc@30 (%, mean ± standard error over draws); registered / kept: mean cameras\n")
+    print("Acc@30 (Acc@15) (%, mean ± standard error over draws); registered / kept: mean "
+          "cameras; seconds: median per draw\n")
     print("| set | N | draws | COLMAP inc | COLMAP global | learned | default | reg inc / glob"
-          " / kept | verdict |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          " / kept | s ref / default / learned | verdict |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     short, fewer, check = [], [], {"right": 0, "wrong": 0, "weak": 0}
     by_n: dict[int, list[float]] = {}  # default - the better COLMAP mapper, per cell
     for s, n in cells:
@@ -370,12 +377,13 @@ def report(files: list[Path]) -> None:
         verdict = ("ok" if a_def >= floor else "SHORT") + f" (vs {rule})"
         if a_def < floor:
             short.append(f"{s} N={n}: default {100 * a_def:.0f} < {100 * floor:.0f} ({rule})")
-        print(f"| {s} | {n} | {len(full)} | {mean_se(inc)} | {mean_se(glob)} | "
-              f"{mean_se([lr['acc30'] for lr in lrn]) if lrn else '–'} | "
-              f"{mean_se([f['acc30'] for f in dft])}"
+        seconds = " / ".join(f"{np.median([r['seconds'] for r in rs]):.0f}" if rs else "–"
+                             for rs in (ref, dft, lrn))
+        print(f"| {s} | {n} | {len(full)} | {accs([r['incremental'] for r in ref])} | "
+              f"{accs([r['global'] for r in ref])} | {accs(lrn) if lrn else '–'} | {accs(dft)}"
               f" | {np.mean([r['incremental']['registered'] for r in ref]):.1f} / "
               f"{np.mean([r['global']['registered'] for r in ref]):.1f} / "
-              f"{np.mean([f['kept'] for f in dft]):.1f} | {verdict} |")
+              f"{np.mean([f['kept'] for f in dft]):.1f} | {seconds} | {verdict} |")
     print(f"\ndraws where the default keeps fewer cameras than the better COLMAP mapper "
           f"registers: {len(fewer)}")
     for line in fewer:
