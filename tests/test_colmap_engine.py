@@ -243,9 +243,14 @@ def test_given_masks_become_the_colmap_mask_files(tmp_path):
     box[6:30, 5:25] = True
     assert np.array_equal(written(1), box)  # no mask: its box
     assert written(2).all()  # neither: the whole image
-    turned = displayed_mask(stored, (40, 60), 6) > 0.4
+    turned = displayed_mask(stored, (40, 60), 6) > 0.5
     assert np.array_equal(written(3), turned)
     assert not _write_masks(masks, names, sizes, None, [None] * 4)
+    # a soft mask (CO3D's) keeps features where it is above half scale, as the reference
+    # pipeline binarizes it (v > 127), not from the boxes' 0.4
+    soft = np.tile(np.linspace(0, 255, 60).round().astype(np.uint8), (40, 1))
+    assert _write_masks(masks, names[:1], sizes[:1], None, [soft])
+    assert np.array_equal(written(0), soft > 127) and not np.array_equal(soft > 127, soft > 102)
 
 
 def test_reconstruct_hands_the_extractor_the_masks(monkeypatch, tmp_path):

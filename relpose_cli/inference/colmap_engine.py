@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from relpose_cli.data.images import MASK_THRESHOLD, photo_header
+from relpose_cli.data.images import photo_header
 from relpose_cli.inference.colmap_images import (
     camera_groups,
     copy_matched,
@@ -64,6 +64,10 @@ MAX_IMAGE_SIZE = 1000
 MIN_POINTS = 8
 WELL_SEEN = 100
 MIN_EDGE_INLIERS = 30
+# A mask pixel keeps features above half scale, as the floor's reference binarizes a set's masks
+# (the boxes take soft masks above images.MASK_THRESHOLD, CO3D's 0.4: on CO3D's soft masks the
+# extra rim lost the backpack's 3 photos that COLMAP registers with the half-scale masks)
+FEATURE_MASK_THRESHOLD = 0.5
 # Keep the largest model (cameras, 2D points, coloured 3D points) for the exports' points
 KEEP_MODEL = True
 
@@ -233,7 +237,7 @@ def _write_masks(folder: Path, names: Sequence[str], sizes: Sequence[tuple[int, 
         if masks is not None and masks[k] is not None:
             orient = orientations[k] if orientations is not None else 1
             try:
-                keep = displayed_mask(masks[k], (w, h), orient, name) > MASK_THRESHOLD
+                keep = displayed_mask(masks[k], (w, h), orient, name) > FEATURE_MASK_THRESHOLD
             except RelposeError as e:
                 logger.warning("image %d: unusable mask (%s); using its box", k, e)
             if keep is not None and not keep.any():
