@@ -59,6 +59,7 @@ def sharpness(frame: np.ndarray) -> float:
     """Variance of the Laplacian of a (H, W, 3) BGR frame's grey copy SHARPNESS_SIDE px on the
     long side (higher: sharper)."""
     import cv2
+
     grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
     h, w = grey.shape
     f = SHARPNESS_SIDE / max(h, w)
@@ -70,6 +71,7 @@ def sharpness(frame: np.ndarray) -> float:
 
 def _open(video: Path) -> cv2.VideoCapture:
     import cv2
+
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
         cap.release()
@@ -123,6 +125,7 @@ def extract_frames(video: str | Path, n: int, out_dir: str | Path) -> list[Path]
     JPEGs `frame_<index>.jpg` in `out_dir` (created if missing); returns their paths in frame
     order. RelposeError for an unreadable video, n < 3 or n above its frame count."""
     import cv2
+
     video, out_dir = Path(video), Path(out_dir)
     if n < MIN_FRAMES:
         raise RelposeError(f"--frames must be at least {MIN_FRAMES}, got {n}")

@@ -132,19 +132,18 @@ def import_in_order(pycolmap, database: Path, images: Path, names: Sequence[str]
         pycolmap.import_images(database, images, camera_mode=pycolmap.CameraMode.PER_IMAGE,
                                image_names=list(names), options=reader)
         return
-    cameras = [default_camera(pycolmap, w, h, reader.camera_params) for w, h in sizes]
+    cameras = [default_camera(pycolmap, w, h, reader) for w, h in sizes]
     write_images(pycolmap, database, names, cameras, range(len(names)))
 
 
-def default_camera(pycolmap, width: int, height: int, params: str = ""):
-    """The SIMPLE_RADIAL camera COLMAP's import makes for a photo without EXIF focal: focal
-    1.2 x the long side, no prior (or the reader's `camera_params`, a prior)."""
-    camera = pycolmap.Camera.create_from_model_id(
-        pycolmap.INVALID_CAMERA_ID, pycolmap.CameraModelId.SIMPLE_RADIAL,
-        1.2 * max(width, height), width, height)
-    camera.has_prior_focal_length = bool(params)
-    if params:
-        camera.params = [float(v) for v in params.split(",")]
+def default_camera(pycolmap, width: int, height: int, reader):
+    """The camera COLMAP's import makes with `reader`'s options for a photo without EXIF focal:
+    its camera model, focal 1.2 x the long side and no prior (or its `camera_params`, a prior)."""
+    camera = pycolmap.Camera.create_from_model_name(
+        pycolmap.INVALID_CAMERA_ID, reader.camera_model, 1.2 * max(width, height), width, height)
+    camera.has_prior_focal_length = bool(reader.camera_params)
+    if reader.camera_params:
+        camera.params = [float(v) for v in reader.camera_params.split(",")]
     return camera
 
 
