@@ -121,7 +121,11 @@ def best_relative(scorer: Scorer) -> tuple[Tensor, Tensor]:
     """Each ordered pair's best relative rotation (N, N, 3, 3) float64 and its probability (N, N).
     """
     grid, energies = tabulate(scorer)
-    prob, index = torch.softmax(energies.double(), -1).max(-1)
+    n = energies.shape[0]
+    prob = torch.empty(n, n, dtype=torch.float64)
+    index = torch.empty(n, n, dtype=torch.long)
+    for i in range(n):  # a row at a time: the whole table in float64 was 5.8 GB at N = 100
+        prob[i], index[i] = torch.softmax(energies[i].double(), -1).max(-1)
     eye = torch.eye(scorer.n, dtype=torch.bool)
     return grid.double()[index], prob.masked_fill(eye, 0.0)
 
