@@ -24,7 +24,7 @@ from torch import Tensor
 
 from relpose_cli.geometry.so3_grid import healpix_grid
 from relpose_cli.inference.scorer import PairTerm, TableScorer
-from relpose_cli.inference.solvers.modes import top_modes
+from relpose_cli.inference.solvers.modes import best_cells, top_modes
 
 ProgressFn = Callable[[int, int], None]
 MAX_BATCH = 1 << 16  # (pair, rotation) elements per MLP call: bounds memory to ~100 MB
@@ -101,7 +101,7 @@ class PairwiseTable:
 
     def best(self) -> tuple[Tensor, Tensor]:
         """Each pair's best grid index (N, N) and its probability (N, N) (diagonal 0)."""
-        prob, index = torch.softmax(self.energies.double(), -1).max(-1)
+        index, prob = best_cells(self.energies)
         return index, prob.masked_fill(torch.eye(self.n, dtype=torch.bool), 0.0)
 
     def best_rotations(self) -> Tensor:

@@ -18,6 +18,7 @@ from torch import Tensor
 from relpose_cli.geometry.rotations import quaternion_to_matrix
 from relpose_cli.geometry.so3_grid import super_fibonacci
 from relpose_cli.inference.scorer import Scorer
+from relpose_cli.inference.solvers.modes import best_cells
 
 Pair = tuple[int, int]
 ProgressFn = Callable[[int, int], None]  # (done, total) -> None
@@ -121,11 +122,7 @@ def best_relative(scorer: Scorer) -> tuple[Tensor, Tensor]:
     """Each ordered pair's best relative rotation (N, N, 3, 3) float64 and its probability (N, N).
     """
     grid, energies = tabulate(scorer)
-    n = energies.shape[0]
-    prob = torch.empty(n, n, dtype=torch.float64)
-    index = torch.empty(n, n, dtype=torch.long)
-    for i in range(n):  # a row at a time: the whole table in float64 was 5.8 GB at N = 100
-        prob[i], index[i] = torch.softmax(energies[i].double(), -1).max(-1)
+    index, prob = best_cells(energies)
     eye = torch.eye(scorer.n, dtype=torch.bool)
     return grid.double()[index], prob.masked_fill(eye, 0.0)
 
