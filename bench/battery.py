@@ -340,18 +340,15 @@ def report(files: list[Path]) -> None:
     for s, n in cells:
         ds = sorted({d for s2, n2, d, _ in rows if (s2, n2) == (s, n)})
         # a cell's draws with the reference and the default rows; the learned rows may be
-        # missing where the learned model alone was too slow to run (N = 100), and the cell then
-        # has no learned column and is judged against COLMAP only
+        # missing from some where the learned model alone was too slow to run (N = 100): its
+        # column then says on how many draws, and the default is held to it on those
         full = [d for d in ds if all((s, n, d, m) in rows for m in ("reference", "default"))]
         if not full:
             continue
         ref = [rows[(s, n, d, "reference")] for d in full]
         dft = [rows[(s, n, d, "default")] for d in full]
-        lrn = [rows[(s, n, d, "learned")] for d in full if (s, n, d, "learned") in rows]
-        if lrn and len(lrn) < len(full):
-            full = [d for d in full if (s, n, d, "learned") in rows]
-            ref = [rows[(s, n, d, "reference")] for d in full]
-            dft = [rows[(s, n, d, "default")] for d in full]
+        with_lrn = [d for d in full if (s, n, d, "learned") in rows]
+        lrn = [rows[(s, n, d, "learned")] for d in with_lrn]
         for lr in lrn:
             for k in check:
                 check[k] += lr.get("check", {}).get(k, 0)
@@ -374,13 +371,18 @@ def report(files: list[Path]) -> None:
             rule = "learned"
         else:
             floor, rule = 0.0, "nothing: no learned rows"
-        verdict = ("ok" if a_def >= floor else "SHORT") + f" (vs {rule})"
-        if a_def < floor:
-            short.append(f"{s} N={n}: default {100 * a_def:.0f} < {100 * floor:.0f} ({rule})")
+        held = a_def if rule != "learned" else np.mean(
+            [rows[(s, n, d, "default")]["acc30"] for d in with_lrn])
+        verdict = ("ok" if held >= floor else "SHORT") + f" (vs {rule})"
+        if held < floor:
+            short.append(f"{s} N={n}: default {100 * held:.0f} < {100 * floor:.0f} ({rule})")
+        learned = accs(lrn) if lrn else "–"
+        if lrn and len(lrn) < len(full):
+            learned += f" [{len(lrn)} of {len(full)} draws]"
         seconds = " / ".join(f"{np.median([r['seconds'] for r in rs]):.0f}" if rs else "–"
                              for rs in (ref, dft, lrn))
         print(f"| {s} | {n} | {len(full)} | {accs([r['incremental'] for r in ref])} | "
-              f"{accs([r['global'] for r in ref])} | {accs(lrn) if lrn else '–'} | {accs(dft)}"
+              f"{accs([r['global'] for r in ref])} | {learned} | {accs(dft)}"
               f" | {np.mean([r['incremental']['registered'] for r in ref]):.1f} / "
               f"{np.mean([r['global']['registered'] for r in ref]):.1f} / "
               f"{np.mean([f['kept'] for f in dft]):.1f} | {seconds} | {verdict} |")
