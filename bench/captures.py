@@ -30,7 +30,7 @@ CAPTURES = {
     "walk1000-c": ("walk", 1000, 750, 16, None),
     "turntable540-d": ("turntable", 540, 960, 24, None),
     "walk540-e": ("walk", 540, 960, 32, 100),  # 100 photos: solve_end_to_end's memory
-    "walk540-f": ("walk", 540, 960, 40, 200),  # 200 photos: N = 100 draws, a folder of 200
+    "walk540-f": ("walk", 540, 960, 40, 200),  # 200 photos: N = 100 draws that differ
 }
 
 
