@@ -101,8 +101,7 @@ class PairwiseTable:
 
     def best(self) -> tuple[Tensor, Tensor]:
         """Each pair's best grid index (N, N) and its probability (N, N) (diagonal 0)."""
-        index, prob = best_cells(self.energies)
-        return index, prob.masked_fill(torch.eye(self.n, dtype=torch.bool), 0.0)
+        return best_cells(self.energies)
 
     def best_rotations(self) -> Tensor:
         """(N, N, 3, 3) float64 best R_j_from_i of every pair."""

@@ -123,8 +123,7 @@ def best_relative(scorer: Scorer) -> tuple[Tensor, Tensor]:
     """
     grid, energies = tabulate(scorer)
     index, prob = best_cells(energies)
-    eye = torch.eye(scorer.n, dtype=torch.bool)
-    return grid.double()[index], prob.masked_fill(eye, 0.0)
+    return grid.double()[index], prob
 
 
 def camera_confidence(scorer: Scorer, R: Tensor, threshold_deg: float = 15.0) -> Tensor:

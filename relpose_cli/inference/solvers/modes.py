@@ -36,11 +36,11 @@ def top_modes(
 
 
 def best_cells(energies: Tensor) -> tuple[Tensor, Tensor]:
-    """Each distribution's best grid index (N, N) and its probability (N, N) float64 of an
+    """Each pair's best grid index (N, N) and its probability (N, N) float64, diagonal 0, of an
     (N, N, G) table, a row at a time (the whole table in float64 was 5.8 GB at N = 100)."""
     n = energies.shape[0]
     prob = torch.empty(energies.shape[:-1], dtype=torch.float64)
     index = torch.empty(energies.shape[:-1], dtype=torch.long)
     for i in range(n):
         prob[i], index[i] = torch.softmax(energies[i].double(), -1).max(-1)
-    return index, prob
+    return index, prob.masked_fill(torch.eye(n, dtype=torch.bool), 0.0)
