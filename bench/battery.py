@@ -171,7 +171,7 @@ def run_default(folder: Path, R_gt: np.ndarray) -> tuple[dict, object]:
     from relpose_cli import api
 
     t = time.perf_counter()
-    sol = api.solve(folder)
+    sol = api.solve(folder, find_boxes=True)  # the learned row's crops (`run_learned`)
     row = {"seconds": time.perf_counter() - t, **scores(sol.cameras.R, R_gt)}
     sources = [f.get("source") for f in sol.fields] if sol.fields else []
     row["kept"] = sum(s == "reconstruction" for s in sources)

@@ -53,6 +53,7 @@ def solve(
     box: str = "auto",
     register: Cameras | str | Path | None = None,
     progress=None,
+    find_boxes: bool = False,
 ) -> Solution:
     """Camera rotations (and object-facing cameras) of the photos in `folder`.
 
@@ -61,7 +62,9 @@ def solve(
     self-calibration, else a 60° field of view). distance: t = (0, 0, distance). bboxes / masks
     / box: object boxes (a bboxes.json, a mask folder, else "auto" or "whole"). register:
     cameras (or a cams.json) kept fixed while the other photos are added. progress: a Rich
-    Progress or None.
+    Progress or None. Automatic boxes are found where the learned model needs its crops or
+    the background may stand still; find_boxes: also where the geometry placed every photo of
+    a walk around without them (`--save-boxes`; else cams.json says "whole", what was used).
     """
     from relpose_cli.data.autobox import check_mode
     from relpose_cli.data.folder import load_photo_set
@@ -80,25 +83,33 @@ def solve(
         register = read_cameras(register)
     if weights is not None and options.geometry != "only":
         check_checkpoint_file(Path(weights))  # before the geometry starts
-    # automatic boxes for a geometry solve are found beside the reconstruction (`_reconstruction`)
+    # automatic boxes for a geometry solve are found when needed (`_solve`)
     geometry = register is None and options.geometry != "off"
     photo_set = load_photo_set(folder, bboxes=bboxes, masks=masks,
                                box="whole" if geometry else box)
     auto = geometry and box == "auto" and photo_set.boxes is None
     if progress is None:
         with make_progress(quiet=True) as bar:
-            return _solve(photo_set, options, weights, focal, distance, register, bar, auto)
-    return _solve(photo_set, options, weights, focal, distance, register, progress, auto)
+            return _solve(photo_set, options, weights, focal, distance, register, bar, auto,
+                          find_boxes)
+    return _solve(photo_set, options, weights, focal, distance, register, progress, auto,
+                  find_boxes)
 
 
 def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar,
-           auto: bool = False) -> Solution:
+           auto: bool = False, find_boxes: bool = False) -> Solution:
+    from relpose_cli.data.folder import add_auto_boxes
+
     prior, focal_source = known_focal(photo_set, focal)
     recon = None
     if old is None and opts.geometry != "off":
-        recon = _reconstruction(photo_set, prior, opts.seed, bar, auto)
+        recon, found = _reconstruction(photo_set, prior, opts.seed, bar, auto)
+        auto = auto and not found
     complete = recon is not None and all(k in recon.rotations for k in range(len(photo_set)))
-    if recon is not None and (opts.geometry == "only" or complete):
+    alone = recon is not None and (opts.geometry == "only" or complete)
+    if auto and (find_boxes or not alone):
+        add_auto_boxes(photo_set)  # the learned model's crops (or --save-boxes)
+    if alone:
         # the geometry placed every photo (or was asked for alone): no model, no torch
         from relpose_cli.inference.geometry_only import colmap_only_rotations
 
@@ -380,31 +391,18 @@ def gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
     return {t: float(np.mean(errors < t)) for t in (15.0, 30.0)}  # strictly, as metrics.accuracy
 
 
-def _idle_priority(fn, *args):
-    """fn(*args) on this thread at the lowest CPU priority (Linux sets it per thread), so it
-    takes the cores COLMAP leaves idle (the end of extraction, the one-thread mappers) rather
-    than slowing COLMAP's own threads down."""
-    import os
-    import threading
-
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
-    except (AttributeError, OSError):  # not Linux: the usual priority
-        pass
-    return fn(*args)
-
-
 def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: bool):
-    """pycolmap's reconstruction of the photos: keypoints on the whole photos, on the object
-    only when the background stands still (`folder.keypoint_region`); the shared camera started
-    at a known focal. auto: the set still needs its automatic boxes, found beside the
-    reconstruction of the whole photos (a walk around, the usual capture; COLMAP's extraction
-    leaves a core idle while its last photos finish), which runs again on the objects only when
-    the boxes show a still background. Where the photos' masks leave the whole-photo mapping
-    short of some photos, it runs again inside the masks (COLMAP's pipeline with the set's
-    masks, the reference the battery holds it to) and the one registering more is kept."""
-    from concurrent.futures import ThreadPoolExecutor
+    """(pycolmap's reconstruction of the photos, whether the automatic boxes were found).
 
+    Keypoints on the whole photos, on the object only when the background stands still
+    (`folder.keypoint_region`); the shared camera started at a known focal. auto: the set has
+    no boxes yet: beside the mapping of the whole photos (a walk around, the usual capture)
+    their border strips tell whether the background may stand still (`may_stand_still`); only
+    then are the boxes found, and the reconstruction runs again on the objects where they show
+    a still background. Where the photos' masks leave the whole-photo mapping short of some
+    photos, it runs again inside the masks (COLMAP's pipeline with the set's masks, the
+    reference the battery holds it to) and the one registering more is kept."""
+    from relpose_cli.data.background import may_stand_still
     from relpose_cli.data.folder import add_auto_boxes, keypoint_region
     from relpose_cli.inference.colmap_engine import reconstruct
 
@@ -413,18 +411,23 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: b
     if prior is not None and np.ptp(prior) <= 0.01 * np.median(prior):
         start = float(np.median(prior))
 
-    def run(boxes=None, masks=None):
+    def run(boxes=None, masks=None, beside=None):
         return reconstruct(photo_set.paths, photo_set.sizes, boxes, photo_set.orientations,
-                           seed=seed, masks=masks, focal=start, models=photo_set.camera_models)
+                           seed=seed, masks=masks, focal=start, models=photo_set.camera_models,
+                           beside=beside)
+
+    found = []
+
+    def boxes_if_still() -> None:
+        if may_stand_still(photo_set.paths):
+            found.append(add_auto_boxes(photo_set))
 
     if auto:
-        with ThreadPoolExecutor(1) as pool:
-            found = pool.submit(_idle_priority, add_auto_boxes, photo_set)
-            recon = run()
-            found.result()
-        boxes, masks = keypoint_region(photo_set)
-        if boxes is not None:
-            recon = run(boxes, masks)
+        recon = run(beside=boxes_if_still)
+        if found:
+            boxes, masks = keypoint_region(photo_set)
+            if boxes is not None:
+                recon = run(boxes, masks)
     else:
         boxes, masks = keypoint_region(photo_set)
         recon = run(boxes, masks)
@@ -437,4 +440,4 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: b
                             len(recon.rotations))
                 recon = inside
     bar.update(task, total=1, completed=1)
-    return recon
+    return recon, bool(found)

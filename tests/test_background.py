@@ -3,19 +3,28 @@
 import numpy as np
 from PIL import Image
 
-from relpose_cli.data.background import background_correlation, still_background
+from relpose_cli.data.background import (
+    background_correlation,
+    border_correlation,
+    may_stand_still,
+    still_background,
+)
 
 BOX = (40.0, 40.0, 88.0, 88.0)  # the object's box in every 128-px photo
 
 
-def _photos(folder, still: bool, n: int = 4) -> list:
+def _photos(folder, still: bool, n: int = 4, rows: slice = slice(40, 88),
+            cols: slice = slice(40, 88)) -> list:
+    """n photos of a random wall (still, or shifted a photo) with a random object over
+    [rows, cols], new in every photo (it turns)."""
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)
     wall = rng.integers(0, 255, (128, 128, 3), dtype=np.uint8)
     paths = []
     for k in range(n):
         img = wall.copy() if still else np.roll(wall, 23 * (k + 1), axis=1)
-        img[40:88, 40:88] = rng.integers(0, 255, (48, 48, 3), dtype=np.uint8)  # the object
+        obj = img[rows, cols]
+        obj[:] = rng.integers(0, 255, obj.shape, dtype=np.uint8)
         paths.append(folder / f"{k}.png")
         Image.fromarray(img).save(paths[-1])
     return paths
@@ -55,3 +64,13 @@ def test_keypoints_on_the_object_only_on_a_still_background(tmp_path):
             assert boxes is not None and len(boxes) == 4
         else:  # a walk around: the whole photos
             assert boxes is None and masks is None
+
+
+def test_border_strips_tell_a_walk_around_without_boxes(tmp_path):
+    """The border strips need no box: a moving wall moves in all four; a still room shows in
+    the one strip left beside an object that fills the rest of the photo."""
+    moving = _photos(tmp_path / "moving", False)
+    assert border_correlation(moving) < 0.3 and not may_stand_still(moving)
+    big = _photos(tmp_path / "big", True, rows=slice(16, 128), cols=slice(0, 128))
+    assert border_correlation(big) > 0.99 and may_stand_still(big)
+    assert not still_background(big, [(128, 128)] * 4, None)  # the whole photos say "moving"

@@ -12,6 +12,7 @@ from scenes import hide_module  # tests/scenes.py
 
 from relpose_cli.data.folder import displayed_mask, keypoint_region, load_photo_set
 from relpose_cli.data.images import mask_box, orient_box
+from relpose_cli.errors import RelposeError
 from relpose_cli.geometry.rotations import random_rotations
 from relpose_cli.inference.colmap_engine import (
     Reconstruction,
@@ -165,10 +166,13 @@ def test_masks_follow_the_turning_object_not_the_still_background(still_turntabl
 
 def test_missing_pycolmap_is_one_warning_and_no_cameras(monkeypatch, caplog, tmp_path):
     hide_module(monkeypatch, "pycolmap")
+    ran = []
     with caplog.at_level(logging.WARNING, logger="relpose"):
-        rec = reconstruct([tmp_path / "a.png", tmp_path / "b.png"], [(8, 8)] * 2)
+        rec = reconstruct([tmp_path / "a.png", tmp_path / "b.png"], [(8, 8)] * 2,
+                          beside=lambda: ran.append(1))
     assert rec.rotations == {} and rec.focal is None
     assert len([r for r in caplog.records if r.levelno >= logging.WARNING]) == 1
+    assert ran == [1]  # the work beside it runs all the same
 
 
 def _blank_photos(folder: Path, n: int, side: int) -> list[Path]:
@@ -192,6 +196,30 @@ def test_failing_reconstruction_is_one_warning_and_no_cameras(monkeypatch, caplo
     assert rec.rotations == {}
     warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert len(warnings) == 1 and "database is locked" in warnings[0].getMessage()
+
+
+def test_work_beside_starts_once_matches_are_verified_and_its_error_is_raised(monkeypatch,
+                                                                           tmp_path):
+    """The automatic boxes run beside the mappers, not beside SIFT (whose threads they slowed),
+    exactly once; an error of theirs reaches the caller."""
+    pycolmap = pytest.importorskip("pycolmap")
+    order = []
+    real = pycolmap.match_exhaustive
+
+    def matching(*args, **kwargs):
+        order.append("matching")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pycolmap, "match_exhaustive", matching)
+    paths = _blank_photos(tmp_path, 3, 16)
+    reconstruct(paths, [(16, 16)] * 3, beside=lambda: order.append("beside"))
+    assert order == ["matching", "beside"]
+
+    def fails():
+        raise RelposeError("unreadable photo")
+
+    with pytest.raises(RelposeError, match="unreadable photo"):
+        reconstruct(paths, [(16, 16)] * 3, beside=fails)
 
 
 def test_support_keeps_cameras_the_geometry_pins_down():

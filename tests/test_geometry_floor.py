@@ -144,9 +144,12 @@ def test_choose_keeps_the_most_registered_then_shared_then_incremental():
                  "global/per-image": 4}) == "global"
 
 
-def _region_calls(tmp_path, monkeypatch, registered, masks: bool, still: bool):
+def _region_calls(tmp_path, monkeypatch, registered, masks: bool, still: bool,
+                  border: bool | None = None):
     """api._reconstruction on a 4-photo set with a fake reconstruction registering
-    `registered(boxes, masks)` photos -> (the region of each call, the kept count)."""
+    `registered(boxes, masks)` photos -> (the region of each call, the kept count, the set).
+    still: what the boxes say of the background; border: what its border strips say (`still`
+    unless given)."""
     from PIL import Image
 
     from relpose_cli.data import background, folder
@@ -163,18 +166,23 @@ def _region_calls(tmp_path, monkeypatch, registered, masks: bool, still: bool):
             Image.fromarray(mask).save(tmp_path / "masks" / f"{k}.png")
     calls = []
 
-    def fake(paths, sizes, boxes=None, orientations=None, seed=0, masks=None, **_):
+    def fake(paths, sizes, boxes=None, orientations=None, seed=0, masks=None, beside=None,
+             **_):
         calls.append("masks" if masks else "boxes" if boxes else "whole")
+        if beside is not None:
+            beside()
         n = registered(boxes, masks)
         return colmap_engine.Reconstruction({k: np.eye(3) for k in range(n)})
 
     monkeypatch.setattr(colmap_engine, "reconstruct", fake)
     monkeypatch.setattr(background, "still_background", lambda *a: still)
+    monkeypatch.setattr(background, "may_stand_still",
+                        lambda *a: still if border is None else border)
     monkeypatch.setattr(folder, "auto_boxes", lambda paths: ([(8.0, 6.0, 56.0, 42.0)] * 4,
                                                              ["auto"] * 4))
     photo_set = load_photo_set(tmp_path, box="whole")
     with progress(quiet=True) as bar:
-        recon = api._reconstruction(photo_set, None, 0, bar, auto=not masks)
+        recon, _ = api._reconstruction(photo_set, None, 0, bar, auto=not masks)
     return calls, len(recon.rotations), photo_set
 
 
@@ -196,12 +204,16 @@ def test_a_walk_around_short_of_photos_tries_the_masks_and_keeps_the_larger(tmp_
     assert calls == ["masks"]  # a turntable: the objects only, from the start
 
 
-def test_automatic_boxes_come_beside_the_whole_photo_reconstruction(tmp_path, monkeypatch):
-    """Without boxes or masks the boxes are found while the whole photos are reconstructed;
-    a still background found with them reconstructs again on the objects only."""
+def test_automatic_boxes_wait_for_a_border_that_may_stand_still(tmp_path, monkeypatch):
+    """Without boxes or masks the whole photos are reconstructed while their border strips are
+    read; only where a strip may stand still are the boxes found beside it, and a still
+    background found with them reconstructs again on the objects only."""
     calls, _, photo_set = _region_calls(tmp_path / "a", monkeypatch, lambda b, m: 4,
                                         masks=False, still=False)
+    assert calls == ["whole"] and photo_set.box_sources == ["whole"] * 4  # not needed
+    calls, _, photo_set = _region_calls(tmp_path / "b", monkeypatch, lambda b, m: 4,
+                                        masks=False, still=True)
+    assert calls == ["whole", "boxes"] and photo_set.box_sources == ["auto"] * 4
+    calls, _, photo_set = _region_calls(tmp_path / "c", monkeypatch, lambda b, m: 4,
+                                        masks=False, still=False, border=True)
     assert calls == ["whole"] and photo_set.box_sources == ["auto"] * 4
-    calls, _, _ = _region_calls(tmp_path / "b", monkeypatch, lambda b, m: 4, masks=False,
-                                still=True)
-    assert calls == ["whole", "boxes"]

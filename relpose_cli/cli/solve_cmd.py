@@ -148,7 +148,8 @@ def command(
         folder = frames_folder(folder, frames, frames_dir, out)
     with progress(quiet) as bar:
         sol = api.solve(folder, opts, weights=weights, focal=focal, distance=distance,
-                        bboxes=bboxes, masks=masks, box=box, register=register, progress=bar)
+                        bboxes=bboxes, masks=masks, box=box, register=register, progress=bar,
+                        find_boxes=save_boxes is not None)
     cams = sol.cameras
     write_cameras(cams, out, boxes=image_boxes(sol.photos), fields=sol.fields)
     keep_sparse(sol.reconstruction.sparse if sol.reconstruction is not None else None, out)

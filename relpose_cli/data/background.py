@@ -24,6 +24,8 @@ import numpy as np
 SIDE = 64  # working size of the grey copies
 STILL_NCC = 0.97  # median correlation above this: the background stands still
 MIN_PIXELS = 64  # fewer common background pixels than this: a pair says nothing
+STRIP = 0.1  # border strips' width, of the side (`border_correlation`)
+BORDER_MOVING = 0.9  # no strip correlating above this: the background moves
 
 
 def _grey(path: Path) -> np.ndarray:
@@ -52,11 +54,43 @@ def background_correlation(paths: Sequence[Path], sizes: Sequence[tuple[int, int
     """Median over photo pairs of the background's normalised cross-correlation; None when no
     pair shares enough background pixels."""
     greys = [_grey(Path(p)) for p in paths]
-    backs = [_background(boxes[k] if boxes is not None else None, sizes[k])
-             for k in range(len(paths))]
+    return _correlation(greys, [_background(boxes[k] if boxes is not None else None, sizes[k])
+                                for k in range(len(paths))])
+
+
+def _strips() -> list[np.ndarray]:
+    """(SIDE, SIDE) bool masks of the copies' top, bottom, left and right border strips."""
+    width = max(1, round(STRIP * SIDE))
+    strips = [np.zeros((SIDE, SIDE), bool) for _ in range(4)]
+    strips[0][:width], strips[1][-width:] = True, True
+    strips[2][:, :width], strips[3][:, -width:] = True, True
+    return strips
+
+
+def border_correlation(paths: Sequence[Path]) -> float | None:
+    """The highest over the four border strips of the photos' median correlation there (None
+    when no pair says anything): where the room stands still it shows in some strip beside an
+    object that fills the rest, with no box needed to find it."""
+    greys = [_grey(Path(p)) for p in paths]
+    values = [c for strip in _strips()
+              if (c := _correlation(greys, [strip] * len(greys))) is not None]
+    return max(values) if values else None
+
+
+def may_stand_still(paths: Sequence[Path]) -> bool:
+    """False only when every border strip of the photos moves (`border_correlation` at most
+    BORDER_MOVING): a walk around, told without the automatic boxes that `still_background`
+    needs, so a geometry solve that places every photo does not wait for them."""
+    ncc = border_correlation(paths)
+    return ncc is None or ncc > BORDER_MOVING
+
+
+def _correlation(greys: Sequence[np.ndarray], backs: Sequence[np.ndarray]) -> float | None:
+    """Median over photo pairs of the normalised cross-correlation of the grey copies over the
+    pixels both `backs` keep; None when no pair shares MIN_PIXELS of them."""
     values = []
-    for i in range(len(paths)):
-        for j in range(i + 1, len(paths)):
+    for i in range(len(greys)):
+        for j in range(i + 1, len(greys)):
             common = backs[i] & backs[j]
             if common.sum() < MIN_PIXELS:
                 continue

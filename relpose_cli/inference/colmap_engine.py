@@ -21,7 +21,8 @@ one warning line and an empty result, never an error.
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -264,6 +265,7 @@ def reconstruct(
     masks: Sequence | None = None,
     focal: float | None = None,
     models: Sequence[str] | None = None,
+    beside: Callable[[], object] | None = None,
 ) -> Reconstruction:
     """Reconstruct the photos `paths` (displayed sizes `sizes`, optional object boxes in
     displayed pixels). Photos with an EXIF rotation are handed to COLMAP as displayed, so its
@@ -276,7 +278,44 @@ def reconstruct(
     without it the focal is self-calibrated from the view graph (`focal_calibration`) before
     mapping, and the mapper refines it either way. models: each photo's EXIF "Make Model"
     (`PhotoSet.camera_models`): one camera per (size, model), `colmap_images.camera_groups`.
-    Both MAPPERS run on the matched database (`choose` keeps one)."""
+    Both MAPPERS run on the matched database (`choose` keeps one).
+
+    beside: other work (the automatic boxes) run once on a second thread at the lowest CPU
+    priority from when the matches are verified, while the one-thread mappers leave a core
+    idle (beside extraction it slowed COLMAP's SIFT threads); at the latest when the
+    reconstruction fails or ends. Its exception is raised here."""
+    with ThreadPoolExecutor(1) as pool:
+        job: list[Future] = []
+
+        def start() -> None:
+            if beside is not None and not job:
+                job.append(pool.submit(_idle_priority, beside))
+
+        try:
+            result = _pycolmap_reconstruct(paths, sizes, boxes, orientations, seed, masks,
+                                           focal, models, start)
+        finally:
+            start()
+        if job:
+            job[0].result()
+    return result
+
+
+def _idle_priority(fn: Callable[[], object]) -> object:
+    """fn() on this thread at the lowest CPU priority (Linux sets it per thread), so it takes
+    the core COLMAP leaves idle rather than slowing COLMAP's own threads down."""
+    import os
+    import threading
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):  # not Linux: the usual priority
+        pass
+    return fn()
+
+
+def _pycolmap_reconstruct(paths, sizes, boxes, orientations, seed, masks, focal, models,
+                          matched: Callable[[], None]) -> Reconstruction:
     try:
         import pycolmap
     except ImportError:
@@ -286,14 +325,14 @@ def reconstruct(
     pycolmap.logging.minloglevel = 3  # COLMAP logs every step: keep its lines off the terminal
     try:
         return _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed, masks,
-                            focal, models)
+                            focal, models, matched)
     finally:
         pycolmap.logging.minloglevel = level
 
 
 def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
-                 masks=None,
-                 focal: float | None = None, models=None) -> Reconstruction:
+                 masks=None, focal: float | None = None, models=None,
+                 matched: Callable[[], None] = lambda: None) -> Reconstruction:
     from relpose_cli.inference.focal_calibration import MIN_INLIERS, Calibration, calibrate
 
     pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
@@ -337,6 +376,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
             # one shared camera fewer pairs verified (5 of 10 against 9 on a 5-view walk)
             pycolmap.match_exhaustive(apart, verification_options=verification,
                                       device=pycolmap.Device.cpu)
+            matched()
             if db != apart:
                 copy_matched(pycolmap, apart, db)
             if focal is None and shared:
