@@ -343,3 +343,20 @@ def test_solve_needs_no_torch_before_the_model():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_help_needs_no_torch():
+    """`relpose --help` lists every subcommand without importing torch (~2 s of start-up)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from typer.testing import CliRunner\n"
+            "from relpose_cli.cli.app import _register\n"
+            "from relpose_cli.cli.app import SUBCOMMANDS\n"
+            "res = CliRunner().invoke(_register(SUBCOMMANDS), ['--help'])\n"
+            "assert res.exit_code == 0 and 'train' in res.output, res.output\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"

@@ -5,16 +5,18 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
-import torch
 import typer
 from rich.table import Table
 
 from relpose_cli import api
 from relpose_cli.cli.common import console, handle_errors
 from relpose_cli.errors import RelposeError
+
+if TYPE_CHECKING:  # torch loads when the command runs, not for `relpose --help`
+    import torch
 
 
 def _load_rotation_file(path: Path, what: str) -> torch.Tensor:
@@ -33,6 +35,8 @@ def _load_rotation_file(path: Path, what: str) -> torch.Tensor:
     dets = np.linalg.det(arr)
     if not np.allclose(dets, 1.0, atol=1e-3):
         raise RelposeError(f"{what} file {path}: not rotation matrices (det = {dets.min():.3f})")
+    import torch
+
     return torch.from_numpy(arr).float()
 
 
@@ -91,6 +95,8 @@ def command(
     seed: Annotated[int, typer.Option(help="Seed of the random rotations.")] = 0,
 ) -> None:
     """How are two photos of one object rotated relative to each other? (P(R | I1, I2))"""
+    import torch
+
     from relpose_cli.export.distribution_plot import plot_distribution
     from relpose_cli.geometry.rotations import euler_yaw_pitch_roll, matrix_to_axis_angle
     from relpose_cli.inference.distribution import find_modes

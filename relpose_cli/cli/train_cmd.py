@@ -7,7 +7,6 @@ import os
 from pathlib import Path
 from typing import Annotated
 
-import torch
 import typer
 
 from relpose_cli.cli.common import console, handle_errors, progress
@@ -106,6 +105,8 @@ def command(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Train the RelPose energy model by NLL over SO(3) (runs under torchrun for DDP)."""
+    import torch
+
     from relpose_cli.model.relpose import RelPoseModel
     from relpose_cli.model.weights import init_from
     from relpose_cli.train.curves import plot_learning_curve

@@ -7,10 +7,12 @@ that of the ground truth (geodesic angle, "Rodrigues' formula" in the paper), in
 
 from __future__ import annotations
 
-import numpy as np
-import torch
+from typing import TYPE_CHECKING
 
-from relpose_cli.geometry.rotations import geodesic_distance
+import numpy as np
+
+if TYPE_CHECKING:  # torch loads when a metric is computed, not for `relpose --help`
+    import torch
 
 
 def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -21,6 +23,8 @@ def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _as_tensor(R: np.ndarray | torch.Tensor) -> torch.Tensor:
+    import torch
+
     return torch.as_tensor(np.asarray(R, dtype=np.float64))
 
 
@@ -38,6 +42,8 @@ def relative_rotation_errors(
         raise ValueError(
             f"need matching (N, 3, 3) rotations, got {tuple(Rp.shape)} and {tuple(Rg.shape)}"
         )
+    from relpose_cli.geometry.rotations import geodesic_distance
+
     i, j = pair_indices(Rp.shape[0])
     rel_pred = Rp[j] @ Rp[i].transpose(-1, -2)
     rel_gt = Rg[j] @ Rg[i].transpose(-1, -2)
@@ -48,11 +54,15 @@ def rotation_errors(
     R_pred: np.ndarray | torch.Tensor, R_gt: np.ndarray | torch.Tensor
 ) -> np.ndarray:
     """Geodesic angle in degrees between matching rotations (..., 3, 3) -> (...)."""
+    from relpose_cli.geometry.rotations import geodesic_distance
+
     return np.degrees(geodesic_distance(_as_tensor(R_pred), _as_tensor(R_gt)).numpy())
 
 
 def baseline_bands(baselines_deg) -> list[tuple[str, torch.Tensor]]:
     """(label, mask) of pairs by their true relative-rotation angle: 0-45°, 45-90°, 90-180°."""
+    import torch
+
     b = torch.as_tensor(baselines_deg)
     bounds = ((0, 45), (45, 90), (90, 181))
     return [(f"{lo}-{min(hi, 180)}°", (b >= lo) & (b < hi)) for lo, hi in bounds]
