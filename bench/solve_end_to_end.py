@@ -16,7 +16,8 @@ under PYTHONDONTWRITEBYTECODE, as on the development machine, compiles them at e
 ~0.1 s, and the reference's script imports the package too). Ratios are to COLMAP and to the
 torch import of the same round, so machines of different speed
 compare; the load average is printed with each round, and each process's peak resident memory
-(its own, from wait4).
+and CPU time (its own, from wait4: the work done, less moved by the shared host's load than
+the wall time).
 """
 
 from __future__ import annotations
@@ -45,8 +46,9 @@ print(f"registered {len(reg)} of {len(names)}")
 """
 
 
-def _timed(cmd: list[str]) -> tuple[float, str, float]:
-    """(wall seconds, stdout, peak resident GB of the process) of one run of cmd."""
+def _timed(cmd: list[str]) -> tuple[float, str, float, float]:
+    """(wall seconds, stdout, peak resident GB, CPU seconds (user + system)) of one run of
+    cmd, the last two the process's own, from wait4."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         t = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True)
@@ -57,7 +59,7 @@ def _timed(cmd: list[str]) -> tuple[float, str, float]:
         err.seek(0)
         if proc.returncode != 0:
             raise SystemExit(f"failed ({proc.returncode}): {' '.join(cmd)}\n{err.read()[-2000:]}")
-        return dt, out.read(), usage.ru_maxrss / 2**20
+        return dt, out.read(), usage.ru_maxrss / 2**20, usage.ru_utime + usage.ru_stime
 
 
 def _image_dir(folder: Path) -> Path:
@@ -104,8 +106,8 @@ def main() -> None:
 
     compileall.compile_dir(Path(relpose_cli.__file__).parent, quiet=1)
     print("| set | N | what | wall s (median) | range s | ÷ COLMAP | ÷ import torch | "
-          "peak GB | load | result |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "CPU s (median) | CPU ÷ COLMAP | peak GB | load | result |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for folder in args.folders:
         for n in ns:
             with tempfile.TemporaryDirectory() as tmp:
@@ -113,7 +115,7 @@ def main() -> None:
                 data = _subset(folder, n, tmp_path / "set")
                 images = _image_dir(data)
                 count = len([p for p in images.iterdir() if p.is_file() or p.is_symlink()])
-                rows: dict[str, list[tuple[float, str, float]]] = {}
+                rows: dict[str, list[tuple[float, str, float, float]]] = {}
                 loads = []
                 for _ in range(args.runs):  # interleaved, so load drifts hit every row alike
                     loads.append(os.getloadavg()[0])
@@ -127,18 +129,20 @@ def main() -> None:
                                "--geometry", geometry, *extra]
                         rows.setdefault(f"relpose solve --geometry {geometry}", []).append(
                             _timed(cmd))
-                med = {k: statistics.median(t for t, _, _ in v) for k, v in rows.items()}
+                med = {k: statistics.median(r[0] for r in v) for k, v in rows.items()}
+                cpu = {k: statistics.median(r[3] for r in v) for k, v in rows.items()}
                 load = f"{min(loads):.1f}–{max(loads):.1f}"
                 for what, runs in rows.items():
-                    times = [t for t, _, _ in runs]
-                    peak = max(m for _, _, m in runs)
+                    times = [r[0] for r in runs]
+                    peak = max(r[2] for r in runs)
                     last = runs[-1][1]
                     result = (last.strip().splitlines()[-1] if what == "COLMAP pipeline"
                               else _accuracy(last))
                     print(f"| {folder.name} | {count} | {what} | {med[what]:.2f} | "
                           f"{min(times):.2f}–{max(times):.2f} | "
                           f"{med[what] / med['COLMAP pipeline']:.2f} | "
-                          f"{med[what] / med['import torch']:.2f} | {peak:.2f} | {load} | "
+                          f"{med[what] / med['import torch']:.2f} | {cpu[what]:.2f} | "
+                          f"{cpu[what] / cpu['COLMAP pipeline']:.2f} | {peak:.2f} | {load} | "
                           f"{result} |",
                           flush=True)
 
