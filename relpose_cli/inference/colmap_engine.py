@@ -280,15 +280,18 @@ def reconstruct(
     (`PhotoSet.camera_models`): one camera per (size, model), `colmap_images.camera_groups`.
     Both MAPPERS run on the matched database (`choose` keeps one).
 
-    beside: other work (the automatic boxes) run once on a second thread at the lowest CPU
-    priority from when the matches are verified, while the one-thread mappers leave a core
-    idle (beside extraction it slowed COLMAP's SIFT threads); at the latest when the
-    reconstruction fails or ends. Its exception is raised here."""
+    beside: other work (the background test, `api._reconstruction`) run once on a second
+    thread at the lowest CPU priority from when the matches are verified, while the one-thread
+    mappers leave a core idle (beside extraction the boxes slowed COLMAP's SIFT threads); at
+    the latest when the reconstruction fails or ends. Its exception is raised here."""
+    if beside is None:
+        return _pycolmap_reconstruct(paths, sizes, boxes, orientations, seed, masks, focal,
+                                     models, lambda: None)
     with ThreadPoolExecutor(1) as pool:
         job: list[Future] = []
 
         def start() -> None:
-            if beside is not None and not job:
+            if not job:
                 job.append(pool.submit(_idle_priority, beside))
 
         try:
@@ -296,8 +299,7 @@ def reconstruct(
                                            focal, models, start)
         finally:
             start()
-        if job:
-            job[0].result()
+        job[0].result()
     return result
 
 
