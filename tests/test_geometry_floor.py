@@ -55,6 +55,24 @@ def test_where_colmaps_defaults_register_every_view_the_solve_keeps_every_view(w
     assert sol.cameras.meta["model"] is None  # every camera placed: no model loaded
 
 
+def test_a_walk_around_the_geometry_places_needs_no_automatic_boxes(walk_540x960, monkeypatch):
+    """The boxes only crop the learned model's inputs and tell a turntable: where the border
+    strips show a walk around and the geometry places every photo, none is found (cams.json
+    says whole, what was used), unless asked for (--save-boxes)."""
+    pytest.importorskip("pycolmap")
+    from relpose_cli.data import folder as photo_folder
+
+    folder, _ = walk_540x960
+    calls = []
+    real = photo_folder.auto_boxes
+    monkeypatch.setattr(photo_folder, "auto_boxes", lambda paths: calls.append(1) or real(paths))
+    sol = api.solve(folder)
+    assert calls == [] and sol.photos.box_sources == ["whole"] * 6
+    assert [f["source"] for f in sol.fields] == ["reconstruction"] * 6
+    sol = api.solve(folder, find_boxes=True)
+    assert calls == [1] and "auto" in sol.photos.box_sources
+
+
 def test_where_the_geometry_places_every_photo_torch_is_never_imported(walk_540x960, tmp_path):
     """The command as people run it, its table, cams.json and COLMAP export included."""
     pytest.importorskip("pycolmap")
