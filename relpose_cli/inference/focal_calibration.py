@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -206,14 +207,19 @@ def _calibrate(pycolmap: ModuleType, database_path: Path, min_edges: int,
     f_lo, f_hi = (_focal_for_fov(size, fov) for fov in sorted(fov_range_deg, reverse=True))
     with tempfile.TemporaryDirectory(prefix="relpose-focal-") as tmp:
         work = Path(tmp)
-        found = []
-        for k, fov in enumerate(START_FOVS_DEG):
-            start = _focal_for_fov(size, fov)
+
+        def from_start(k: int) -> float | None:
+            start = _focal_for_fov(size, START_FOVS_DEG[k])
             f = _calibrate_copy(pycolmap, database_path, work / f"start{k}.db", start, seed,
                                 write=False)
             # A focal left exactly at its start is one the calibrator rejected as degenerate.
-            if f is not None and abs(f - start) > 1e-9 * start and f_lo <= f <= f_hi:
-                found.append(f)
+            ok = f is not None and abs(f - start) > 1e-9 * start and f_lo <= f <= f_hi
+            return f if ok else None
+
+        # each start calibrates its own copy and COLMAP's call releases the GIL: two at a time
+        with ThreadPoolExecutor(2) as pool:
+            found = [f for f in pool.map(from_start, range(len(START_FOVS_DEG)))
+                     if f is not None]
         focal = _consensus(found, AGREE, len(START_FOVS_DEG))
         logger.info("focal calibration: %d edges, starts -> %s px, consensus %s", edges,
                     [round(f) for f in found], None if focal is None else round(focal))
