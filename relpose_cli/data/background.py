@@ -11,7 +11,10 @@ outside both object boxes, median over all pairs. It was 1.00 on still-backgroun
 0.01–0.69 on the walk-around sets (gold_cape, the CO3D frames); on the battery's renders
 (bench/captures.py) 0.998–1.000 for the turntable and up to 0.94 for walk-arounds whose photos
 are consecutive frames a few degrees apart, where the first threshold (0.9) took a walk-around
-for a turntable.
+for a turntable. Before it, without boxes: the same correlation over each of the photos' four
+border strips (`may_stand_still`); where none is above 0.9 the room moves and no box is needed
+(1.000 on the turntable's draws, at most 0.81 on the battery's walk-arounds and real sets but
+one CO3D chair, 0.96, and one RayDiffusion draw, 0.90: docs/experiments.md).
 """
 
 from __future__ import annotations
