@@ -327,36 +327,31 @@ def test_load_models_skips_the_network_for_geometry_only(monkeypatch):
     assert eval_cmd._load_models(("hybrid",), None, None) == ("net", None)
 
 
-def test_solve_needs_no_torch_before_the_model():
-    """`relpose solve` imports torch only where the geometry leaves photos to the model: nothing
-    the command needs before the model is loaded may import torch."""
+def _imports_torch(code: str) -> bool:
+    """Whether running `code` in a fresh interpreter leaves torch imported."""
     import subprocess
     import sys
 
-    code = ("import sys\n"
-            "from relpose_cli import api\n"
-            "from relpose_cli.cli import solve_cmd\n"
-            "from relpose_cli.data import autobox, folder\n"
-            "from relpose_cli.export import json_io\n"
-            "from relpose_cli.inference import colmap_engine, focal_calibration\n"
-            "print('torch' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True)
-    assert out.stdout.strip() == "False"
+    out = subprocess.run([sys.executable, "-c", "import sys\n" + code +
+                          "\nprint('torch' in sys.modules)"],
+                         capture_output=True, text=True, check=True)
+    return out.stdout.strip() == "True"
+
+
+def test_solve_needs_no_torch_before_the_model():
+    """`relpose solve` imports torch only where the geometry leaves photos to the model: nothing
+    the command needs before the model is loaded may import torch."""
+    assert not _imports_torch("from relpose_cli import api\n"
+                              "from relpose_cli.cli import solve_cmd\n"
+                              "from relpose_cli.data import autobox, folder\n"
+                              "from relpose_cli.export import json_io\n"
+                              "from relpose_cli.inference import colmap_engine, focal_calibration")
 
 
 def test_help_needs_no_torch():
     """`relpose --help` lists every subcommand without importing torch (~2 s of start-up)."""
-    import subprocess
-    import sys
-
-    code = ("import sys\n"
-            "from typer.testing import CliRunner\n"
-            "from relpose_cli.cli.app import _register\n"
-            "from relpose_cli.cli.app import SUBCOMMANDS\n"
-            "res = CliRunner().invoke(_register(SUBCOMMANDS), ['--help'])\n"
-            "assert res.exit_code == 0 and 'train' in res.output, res.output\n"
-            "print('torch' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True)
-    assert out.stdout.strip() == "False"
+    assert not _imports_torch(
+        "from typer.testing import CliRunner\n"
+        "from relpose_cli.cli.app import SUBCOMMANDS, _register\n"
+        "res = CliRunner().invoke(_register(SUBCOMMANDS), ['--help'])\n"
+        "assert res.exit_code == 0 and 'train' in res.output, res.output")
