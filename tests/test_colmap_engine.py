@@ -222,6 +222,43 @@ def test_work_beside_starts_once_matches_are_verified_and_its_error_is_raised(mo
         reconstruct(paths, [(16, 16)] * 3, beside=fails)
 
 
+def test_sift_threads_fill_every_core_in_the_last_round():
+    from relpose_cli.inference.colmap_engine import extraction_threads
+
+    assert {n: extraction_threads(n, 2) for n in (2, 3, 4, 5, 7, 20, 21)} == {
+        2: 2, 3: 3, 4: 2, 5: 3, 7: 4, 20: 2, 21: 3}
+    assert extraction_threads(5, 1) == 1 and extraction_threads(3, 8) == 8
+    assert all(extraction_threads(n, 4) <= 9 for n in range(1, 60))
+
+
+def test_sift_features_do_not_depend_on_the_thread_count(tmp_path):
+    """What lets `extraction_threads` choose freely: each photo's keypoints and descriptors
+    are the same with 2 SIFT threads as with 3 (the images numbered in photo order)."""
+    pycolmap = pytest.importorskip("pycolmap")
+    from relpose_cli.synthetic.textures import tex_label
+
+    rng = np.random.default_rng(1)
+    names = []
+    for k in range(5):
+        names.append(f"{k}.png")
+        Image.fromarray(tex_label(rng, 160).astype(np.uint8)).save(tmp_path / names[-1])
+    features = []
+    for threads in (2, 3):
+        db = tmp_path / f"{threads}.db"
+        options = pycolmap.FeatureExtractionOptions()
+        options.num_threads = threads
+        pycolmap.extract_features(db, tmp_path, image_names=names, extraction_options=options,
+                                  device=pycolmap.Device.cpu)
+        database = pycolmap.Database.open(db)
+        ids = {im.name: im.image_id for im in database.read_all_images()}
+        features.append([(np.asarray(database.read_keypoints(ids[n])),
+                          np.asarray(database.read_descriptors(ids[n]).data)) for n in names])
+        database.close()
+    assert sum(len(k) for k, _ in features[0]) > 50
+    for (k2, d2), (k3, d3) in zip(*features, strict=True):
+        assert np.array_equal(k2, k3) and np.array_equal(d2, d3)
+
+
 def test_support_keeps_cameras_the_geometry_pins_down():
     from relpose_cli.inference import colmap_engine as ce
 

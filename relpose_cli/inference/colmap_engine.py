@@ -20,6 +20,7 @@ one warning line and an empty result, never an error.
 
 from __future__ import annotations
 
+import os
 import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -93,6 +94,22 @@ class Reconstruction:
     # the model itself (`sparse_model.SparseModel`: every registered image's camera, pose and
     # 2D points, the 3D points with colour and track), for points in the exports; None without
     sparse: object | None = None
+
+
+def extraction_threads(n: int, cores: int | None = None) -> int:
+    """SIFT threads for n photos on `cores` CPUs: the fewest at least `cores` whose last round
+    still fills every core. COLMAP runs one photo a thread and by default as many threads as
+    cores, so with 5 photos on 2 cores the fifth runs alone while a core idles; 3 threads
+    share the cores (time-sliced) and end together: 2.5 photo-times against 3. Each photo's
+    features are the same at any thread count (the images are numbered before extraction,
+    `import_in_order`); at most 2 x cores + 1 threads, each holding one photo's scale space."""
+    if cores is None:  # what COLMAP's -1 takes: the CPUs this process may run on
+        cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                 else os.cpu_count() or 1)
+    for threads in range(cores, min(n, 2 * cores + 1) + 1):
+        if n % threads == 0 or n % threads >= cores:
+            return threads
+    return cores
 
 
 def run_mapper(pycolmap, database: Path, images: Path, out: Path, mapper: str,
@@ -306,7 +323,6 @@ def reconstruct(
 def _idle_priority(fn: Callable[[], object]) -> object:
     """fn() on this thread at the lowest CPU priority (Linux sets it per thread), so it takes
     the core COLMAP leaves idle rather than slowing COLMAP's own threads down."""
-    import os
     import threading
 
     try:
@@ -354,6 +370,7 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
             reader.mask_path = str(mask_dir)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = MAX_IMAGE_SIZE
+        extraction.num_threads = extraction_threads(len(names))
         shared = len(set(groups)) == 1  # one camera for the set
         if focal is not None and shared:
             w, h = staged.sizes[0]
