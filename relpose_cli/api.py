@@ -106,10 +106,7 @@ def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar,
         recon, found = _reconstruction(photo_set, prior, opts.seed, bar, auto)
         auto = auto and not found
     complete = recon is not None and all(k in recon.rotations for k in range(len(photo_set)))
-    # weak cameras beyond what COLMAP's own pipeline registers: the learned model checks them
-    checked = recon is not None and opts.check and bool(recon.weak) and (
-        len(recon.rotations) > recon.floor)
-    alone = recon is not None and (opts.geometry == "only" or (complete and not checked))
+    alone = recon is not None and (opts.geometry == "only" or complete)
     if auto and (find_boxes or not alone):
         add_auto_boxes(photo_set)  # the learned model's crops (or --save-boxes)
     if alone:

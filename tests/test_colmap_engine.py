@@ -273,37 +273,6 @@ def test_support_keeps_cameras_the_geometry_pins_down():
     assert supported({}, edges) == []
 
 
-@pytest.mark.parametrize("weak, runs, floor", [
-    ([], ["shared.db incremental"], 3),  # every photo with support: nothing else to run
-    ([2], ["shared.db incremental", "database.db incremental", "database.db global"], 2),
-])
-def test_colmaps_own_mappers_bound_the_weak_cameras_of_a_complete_model(monkeypatch, tmp_path,
-                                                                        weak, runs, floor):
-    """The shared camera registers every photo, one of them weakly: COLMAP's own pipeline
-    (a camera per image) maps the same matches, and what it registers is the floor the
-    learned check keeps (`Reconstruction.floor`); the shared camera's model stays the one kept."""
-    from relpose_cli.inference import colmap_engine as ce
-
-    calls = []
-    registers = {"incremental": 3, "incremental/per-image": 2, "global/per-image": 1}
-
-    def mapper(pycolmap, database, images, out, label, seed):
-        calls.append(f"{database.name} {label}")
-        return {}
-
-    def largest(maps, index, edges, label, scales):
-        cams = {k: np.eye(3) for k in range(registers[label])}
-        return Reconstruction(cams, mapper=label, weak=weak if "/" not in label else []), None
-
-    monkeypatch.setattr(ce, "run_mapper", mapper)
-    monkeypatch.setattr(ce, "_largest", largest)
-    results = ce._map(None, tmp_path / "shared.db", tmp_path / "database.db", tmp_path,
-                      tmp_path / "sparse", {"a": 0, "b": 1, "c": 2}, [], [(1.0, 1.0)] * 3, 0)
-    best, _ = ce.choose(results)
-    assert calls == runs
-    assert best.mapper == "incremental" and len(best.rotations) == 3 and best.floor == floor
-
-
 @pytest.mark.parametrize("orientation", range(1, 9))
 def test_displayed_mask_turns_with_the_photo(orientation):
     stored = np.zeros((40, 60), np.float32)  # drawn on the stored pixels (60 x 40)

@@ -193,25 +193,6 @@ def test_solve_geometry_modes(tmp_path, weights, fake_colmap, mode):
         assert doc["model"]["name"] == "tiny.pt"
 
 
-@pytest.mark.parametrize("floor, checked", [(3, True), (4, False)])
-def test_weak_cameras_beyond_colmaps_own_count_are_checked_by_the_model(tmp_path, weights,
-                                                                       monkeypatch, floor,
-                                                                       checked):
-    """Every photo registered, one weakly: the model loads to check it only where COLMAP's own
-    pipeline registers fewer photos than the reconstruction (`Reconstruction.floor`)."""
-    def fake(*args, **kwargs):
-        return Reconstruction({k: TRUTH[k] for k in range(4)}, 48.0, weak=[3], floor=floor)
-
-    monkeypatch.setattr(colmap_engine, "reconstruct", fake)
-    out = tmp_path / "cams.json"
-    res = runner.invoke(app, ["solve", str(_folder(tmp_path / "set")), "--out", str(out),
-                              "--weights", str(weights), "--grid-level", "2", "--box", "whole"])
-    assert res.exit_code == 0, res.output
-    doc = json.loads(out.read_text())
-    assert (doc["model"] is not None) == checked
-    assert relative_rotation_errors(read_cameras(out).R, TRUTH[:4]).max() < 1e-4
-
-
 def test_solve_focal_option_wins_and_is_passed_on(tmp_path, weights, fake_colmap):
     root = _folder(tmp_path / "set")
     out = tmp_path / "cams.json"

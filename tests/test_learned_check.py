@@ -103,31 +103,6 @@ def test_the_check_never_drops_a_well_supported_camera(monkeypatch):
     assert placed.settings["colmap_contradicted"] == [3] and placed.settings["new"] == [3]
 
 
-@pytest.mark.parametrize("floor, dropped", [(0, [3, 1]), (4, [3]), (5, [])])
-def test_the_check_keeps_what_colmaps_own_pipeline_registers(monkeypatch, floor, dropped):
-    """A model against weak cameras 3 and 1 (3 the more): it drops them, the most contradicted
-    first, only while more cameras stay than COLMAP's own pipeline registers (`floor`)."""
-    from relpose_cli.model.relpose import tiny_model
-
-    def against_3_and_1(scorer, rotations):
-        keys = sorted(rotations)
-        ratio = torch.full((len(keys), len(keys)), 2.0, dtype=torch.float64)
-        ratio[keys.index(1)] = ratio[:, keys.index(1)] = -20.0
-        ratio[keys.index(3)] = ratio[:, keys.index(3)] = -40.0
-        return keys, ratio.fill_diagonal_(0.0)
-
-    monkeypatch.setattr(lc, "log_density_ratios", against_3_and_1)
-    model = tiny_model(32).eval()
-    images = torch.randn(5, 3, 32, 32, generator=torch.Generator().manual_seed(0))
-    recon = Reconstruction({k: TRUTH[k].numpy() for k in range(5)}, 500.0, weak=[1, 3],
-                           floor=floor)
-    with torch.no_grad():
-        res = pl.colmap_hybrid_rotations(
-            model, images, recon, SolveOptions(grid_level=2, coarse_level=1, top_cells=8))
-    assert res.settings["colmap_contradicted"] == dropped
-    assert res.settings["new"] == sorted(dropped)
-
-
 def test_a_model_that_knows_nothing_vetoes_nothing():
     scorer = PeakedScorer(0.0)
     cams = {k: _turned(TRUTH[k], 40.0 * k) for k in range(5)}

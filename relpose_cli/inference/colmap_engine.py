@@ -87,9 +87,6 @@ class Reconstruction:
     # the focal the calibration's check mapper refined on its own (`Calibration.bundle_adjusted`)
     bundle_adjusted_focal: float | None = None
     weak: list[int] = field(default_factory=list)  # registered, not well supported (`supported`)
-    # the most images COLMAP's own pipeline (a camera per image, either mapper) registers on
-    # these matches: the learned check keeps at least this many cameras (0: no such bound)
-    floor: int = 0
     counts: dict[str, int] = field(default_factory=dict)  # images each mapper registered
     verified_edges: int = 0  # general two-view edges with >= focal_calibration.MIN_INLIERS
     # each registered image's focal in photo pixels (its camera's: one per size and EXIF model)
@@ -161,23 +158,19 @@ def _map(pycolmap, shared: Path, apart: Path, images: Path, out: Path, index: di
          edges: Sequence[tuple[int, int, int]], scales: Sequence[tuple[float, float]],
          seed: int) -> dict[str, tuple[Reconstruction, object | None]]:
     """{label: (`Reconstruction`, pycolmap model)} of the MAPPERS on the `shared` cameras'
-    database and, where the photos share cameras and those leave photos out or register some
-    weakly, again on `apart`, the same matches with COLMAP's own camera per image
-    ("incremental/per-image"): what COLMAP's pipeline registers bounds the learned check
-    (`Reconstruction.floor`). On each database, once a mapper registers every photo the other
-    is not run: it could only tie, and a tie keeps the first."""
+    database and, where they leave photos out and the photos share cameras, again on `apart`,
+    the same matches with COLMAP's own camera per image ("incremental/per-image"). Once one
+    registers every photo the others are not run: they could only tie, and a tie keeps it."""
     results: dict[str, tuple[Reconstruction, object | None]] = {}
 
-    def complete(suffix: str | None = None) -> bool:  # no other result can register more
-        return max((len(r.rotations) for m, (r, _) in results.items()
-                    if suffix is None or m.endswith(suffix)), default=0) == len(index)
+    def complete() -> bool:  # a result registering every photo: no other can register more
+        return max((len(r.rotations) for r, _ in results.values()), default=0) == len(index)
 
     for database, suffix in ((shared, ""), (apart, "/per-image")):
-        if suffix and (database == shared or (
-                complete() and not any(r.weak for r, _ in results.values()))):
+        if suffix and (database == shared or complete()):
             break
         for mapper in MAPPERS:
-            if complete(suffix or None):
+            if complete():
                 break
             label = mapper + suffix
             (out / label).mkdir(parents=True)
@@ -195,15 +188,11 @@ def choose(results: dict[str, tuple[Reconstruction, object | None]]
     """The mapper result to keep: the one registering more images; on a tie the shared camera
     before a camera per image and the incremental mapper before the global one (on 50 frames
     of a figurine video both registered 49, the global one right on 0.54 of the pairs, the
-    incremental one on all). `counts` records what each registered, `floor` the most COLMAP's
-    own pipeline registered."""
+    incremental one on all). `counts` records what each registered."""
     counts = {m: len(r.rotations) for m, (r, _) in results.items()}
     mapper = max(results, key=lambda m: (counts[m], "/" not in m, m.startswith("incremental")))
     best, model = results[mapper]
     best.counts = counts
-    # COLMAP's own pipeline: the per-image cameras' mappers, else (the photos share no
-    # camera) the mappers' own
-    best.floor = max([c for m, c in counts.items() if "/" in m] or counts.values())
     return best, model
 
 

@@ -30,8 +30,8 @@ class SolveOptions:
     faithful; equal to grid_level: the full grid). top_cells: coarse cells refined (None: 32).
     geometry: auto (pycolmap's cameras kept, the learned model places the rest) | off | only.
     check: let the learned model drop weakly supported registered cameras it contradicts
-    (`learned_check`), never below what COLMAP's own pipeline registers
-    (`Reconstruction.floor`).
+    (`learned_check`; off by default: it was wrong more often than right on the battery, and a
+    dropped camera is one fewer than COLMAP keeps).
     """
 
     method: str = "coordinate-ascent"
@@ -43,7 +43,7 @@ class SolveOptions:
     coarse_level: int | None = None
     top_cells: int | None = None
     geometry: str = "auto"
-    check: bool = True
+    check: bool = False
 
     def validate(self) -> SolveOptions:
         """self, or a RelposeError naming the first bad setting (as the CLI option)."""

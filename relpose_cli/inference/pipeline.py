@@ -198,9 +198,8 @@ def colmap_hybrid_rotations(
     """Hybrid v2 (`relpose solve`'s default): COLMAP's cameras kept, the learned energies place
     the rest. scorer: the images' `build_scorer` when it is already built (pair_term unused).
     opts.check: first drop the weakly supported cameras (`Reconstruction.weak`) the learned
-    model contradicts (`learned_check`), the most contradicted first and no more than leave
-    `Reconstruction.floor` kept (what COLMAP's own pipeline registers); they are placed like
-    unregistered ones. A well supported camera is never dropped.
+    model contradicts (`learned_check`); they are placed like unregistered ones. A well
+    supported camera is never dropped.
 
     recon: a `colmap_engine.Reconstruction` of the same N images. The learned solve is
     `estimate_rotations` with the same options; with fewer than MIN_REGISTERED registered
@@ -217,10 +216,8 @@ def colmap_hybrid_rotations(
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
     weak = [k for k in recon.weak if k in registered]
-    room = len(registered) - recon.floor  # cameras beyond what COLMAP's own pipeline keeps
-    contradicted = (learned_check.contradicted_cameras(scorer, registered, weak)[:room]
-                    if opts.check and weak and room > 0 and len(registered) >= MIN_REGISTERED
-                    else [])
+    contradicted = (learned_check.contradicted_cameras(scorer, registered, weak)
+                    if opts.check and weak and len(registered) >= MIN_REGISTERED else [])
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
              "colmap_counts": dict(recon.counts),  # images each mapper registered
              "colmap_registered": len(registered),
