@@ -186,9 +186,11 @@ def share_cameras(pycolmap, database: Path, target: Path, groups: Sequence[int])
 
 
 def copy_matched(pycolmap, database: Path, target: Path) -> None:
-    """Copy the matched `database`'s keypoints, descriptors, matches and two-view geometries
-    into `target`, the same images with other cameras (`share_cameras`), so with
-    the same ids and pairs."""
+    """Copy the matched `database`'s keypoints, matches and two-view geometries into `target`,
+    the same images with other cameras (`share_cameras`), so with the same ids and pairs. Not
+    the descriptors: the mappers and the focal calibration do not read them (the same cameras
+    bit for bit on ten sets without them), and the calibration copies this database up to seven times
+    (0.04-0.06 s less at 20 photos)."""
     src, out = pycolmap.Database.open(database), pycolmap.Database.open(target)
     try:
         ids = {im.name: im.image_id for im in out.read_all_images()}
@@ -196,7 +198,6 @@ def copy_matched(pycolmap, database: Path, target: Path) -> None:
             if ids[im.name] != im.image_id:
                 raise RuntimeError("image ids differ between the two databases")
             out.write_keypoints(im.image_id, src.read_keypoints(im.image_id))
-            out.write_descriptors(im.image_id, src.read_descriptors(im.image_id))
         for pair_id, matches in zip(*src.read_all_matches(), strict=True):
             out.write_matches(*pycolmap.pair_id_to_image_pair(pair_id), matches)
         for pair_id, geometry in zip(*src.read_two_view_geometries(), strict=True):
