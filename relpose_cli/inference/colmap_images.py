@@ -189,8 +189,8 @@ def copy_matched(pycolmap, database: Path, target: Path) -> None:
     """Copy the matched `database`'s keypoints, matches and two-view geometries into `target`,
     the same images with other cameras (`share_cameras`), so with the same ids and pairs. Not
     the descriptors: the mappers and the focal calibration do not read them (the same cameras
-    bit for bit on ten sets without them), and the calibration copies this database up to seven times
-    (0.04-0.06 s less at 20 photos)."""
+    bit for bit on ten sets without them), and the calibration copies this database up to
+    seven times (0.04-0.06 s less at 20 photos)."""
     src, out = pycolmap.Database.open(database), pycolmap.Database.open(target)
     try:
         ids = {im.name: im.image_id for im in out.read_all_images()}
