@@ -134,15 +134,16 @@ def sparse_text(model: SparseModel) -> dict[str, str]:
             raise RelposeError(f"COLMAP cannot store image names with spaces: {im.name!r}")
         lines.append(f"{k + 1} " + " ".join(_fmt(v) for v in (*q[k], *im.t))
                      + f" {cam_ids[im.camera]} {im.name}")
-        lines.append(" ".join(f"{_fmt(x)} {_fmt(y)} {int(i)}"
-                              for (x, y), i in zip(im.xy, im.point3D, strict=True)))
+        xs, ys = np.asarray(im.xy, np.float64).reshape(-1, 2).T.tolist()  # floats: repr
+        lines.append(" ".join(f"{x!r} {y!r} {i}" for x, y, i in
+                              zip(xs, ys, np.asarray(im.point3D).tolist(), strict=True)))
     pts = ["# 3D point list with one line of data per point:",
            "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
            f"# Number of points: {len(model.points)}"]
     for pid, (xyz, rgb, err, track) in sorted(model.points.items()):
-        pts.append(f"{pid} " + " ".join(_fmt(v) for v in xyz) + " "
-                   + " ".join(str(int(c)) for c in rgb) + f" {_fmt(err)} "
-                   + " ".join(f"{a + 1} {b}" for a, b in track))
+        pts.append(f"{pid} " + " ".join(map(repr, np.asarray(xyz, np.float64).tolist())) + " "
+                   + " ".join(map(str, np.asarray(rgb).astype(int).tolist()))
+                   + f" {_fmt(err)} " + " ".join(f"{a + 1} {b}" for a, b in track))
     return {"cameras.txt": "\n".join(cams) + "\n", "images.txt": "\n".join(lines) + "\n",
             "points3D.txt": "\n".join(pts) + "\n"}
 
