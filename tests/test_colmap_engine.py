@@ -233,7 +233,8 @@ def test_sift_threads_fill_every_core_in_the_last_round():
 
 def test_sift_features_do_not_depend_on_the_thread_count(tmp_path):
     """What lets `extraction_threads` choose freely: each photo's keypoints and descriptors
-    are the same with 2 SIFT threads as with 3 (the images numbered in photo order)."""
+    are the same with 2 SIFT threads as with 3 (read back by name: the ids follow the
+    threads, which `import_in_order` fixes in the engine)."""
     pycolmap = pytest.importorskip("pycolmap")
     from relpose_cli.synthetic.textures import tex_label
 

@@ -134,7 +134,7 @@ def sparse_text(model: SparseModel) -> dict[str, str]:
             raise RelposeError(f"COLMAP cannot store image names with spaces: {im.name!r}")
         lines.append(f"{k + 1} " + " ".join(_fmt(v) for v in (*q[k], *im.t))
                      + f" {cam_ids[im.camera]} {im.name}")
-        xs, ys = np.asarray(im.xy, np.float64).reshape(-1, 2).T.tolist()  # floats: repr
+        xs, ys = np.asarray(im.xy, np.float64).reshape(-1, 2).T.tolist()  # repr of floats
         lines.append(" ".join(f"{x!r} {y!r} {i}" for x, y, i in
                               zip(xs, ys, np.asarray(im.point3D).tolist(), strict=True)))
     pts = ["# 3D point list with one line of data per point:",
