@@ -38,8 +38,8 @@ def _report(cams, acc: dict[float, float] | None, focal_source: str) -> None:
         table.add_row(str(k), name, f"{y:.1f}", f"{p:.1f}", f"{r:.1f}",
                       f"{cams.confidence[k]:.2f}")
     console.print(table)
-    f = np.unique(np.round(cams.focal, 1))
-    shown = f"{f[0]:.1f} px" if len(f) == 1 else f"{f.min():.1f}–{f.max():.1f} px"
+    f = sorted(set(np.round(cams.focal, 1).tolist()))  # not np.unique: it imports numpy.ma
+    shown = f"{f[0]:.1f} px" if len(f) == 1 else f"{f[0]:.1f}–{f[-1]:.1f} px"
     sources = {"option": "--focal", "exif": "EXIF", "colmap": "COLMAP self-calibration",
                "default": f"default {DEFAULT_FOV_DEG:g}° field of view"}
     console.print(f"focal: {shown} ({sources[focal_source]})", highlight=False)

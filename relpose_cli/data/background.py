@@ -19,6 +19,7 @@ one CO3D chair, 0.96, and one RayDiffusion draw, 0.90: docs/experiments.md).
 
 from __future__ import annotations
 
+import statistics
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -101,7 +102,8 @@ def _correlation(greys: Sequence[np.ndarray], backs: Sequence[np.ndarray]) -> fl
             a, b = a - a.mean(), b - b.mean()
             denom = np.sqrt((a * a).sum() * (b * b).sum())
             values.append(float((a * b).sum() / denom) if denom > 0 else 1.0)
-    return float(np.median(values)) if values else None
+    # statistics, not np.median: numpy's median imports numpy.ma (10 ms) at its first call
+    return statistics.median(values) if values else None
 
 
 def still_background(paths: Sequence[Path], sizes: Sequence[tuple[int, int]],

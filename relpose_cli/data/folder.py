@@ -15,7 +15,6 @@ are taken as stored-pixel boxes (and rotated) unless they only fit the displayed
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -119,6 +118,8 @@ def _list_images(folder: Path) -> list[Path]:
 
 
 def _check_duplicates(paths: list[Path]) -> None:
+    import hashlib  # only where two files share a size (4 ms to import)
+
     sizes = [p.stat().st_size for p in paths]  # only files of one size can hold the same image
     seen: dict[str, str] = {}
     for p in (p for p, n in zip(paths, sizes, strict=True) if sizes.count(n) > 1):
