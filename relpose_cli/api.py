@@ -106,10 +106,7 @@ def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar,
         recon, found = _reconstruction(photo_set, prior, opts.seed, bar, auto)
         auto = auto and not found
     complete = recon is not None and all(k in recon.rotations for k in range(len(photo_set)))
-    # weak cameras past what COLMAP's own pipeline registers: the learned model checks them
-    checked = recon is not None and bool(recon.weak) and (opts.check or (
-        recon.floor is not None and len(recon.rotations) > recon.floor))
-    alone = recon is not None and (opts.geometry == "only" or (complete and not checked))
+    alone = recon is not None and (opts.geometry == "only" or complete)
     if auto and (find_boxes or not alone):
         add_auto_boxes(photo_set)  # the learned model's crops (or --save-boxes)
     if alone:
@@ -435,14 +432,12 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: b
         boxes, masks = keypoint_region(photo_set)
         recon = run(boxes, masks)
         masked = any(m is not None for m in photo_set.mask_paths)
-        if boxes is None and masked and (len(recon.rotations) < len(photo_set) or recon.weak):
+        if boxes is None and masked and len(recon.rotations) < len(photo_set):
             inside = run(*keypoint_region(photo_set, still=True))
             if len(inside.rotations) > len(recon.rotations):
                 logger.info("features inside the masks register %d photos, the whole photos "
                             "%d: keeping the masks'", len(inside.rotations),
                             len(recon.rotations))
                 recon = inside
-            else:  # past COLMAP's own pipeline (the masks'): its weak cameras may be checked
-                recon.floor = len(inside.rotations)
     bar.update(task, total=1, completed=1)
     return recon, bool(found)

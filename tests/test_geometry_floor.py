@@ -163,12 +163,11 @@ def test_choose_keeps_the_most_registered_then_shared_then_incremental():
 
 
 def _region_calls(tmp_path, monkeypatch, registered, masks: bool, still: bool,
-                  border: bool | None = None, weak=(), out: list | None = None):
+                  border: bool | None = None):
     """api._reconstruction on a 4-photo set with a fake reconstruction registering
     `registered(boxes, masks)` photos -> (the region of each call, the kept count, the set).
     still: what the boxes say of the background; border: what its border strips say (`still`
-    unless given); weak: the cameras the whole photos' reconstruction registers weakly; out:
-    gets the kept reconstruction."""
+    unless given)."""
     from PIL import Image
 
     from relpose_cli.data import background, folder
@@ -191,8 +190,7 @@ def _region_calls(tmp_path, monkeypatch, registered, masks: bool, still: bool,
         if beside is not None:
             beside()
         n = registered(boxes, masks)
-        return colmap_engine.Reconstruction({k: np.eye(3) for k in range(n)},
-                                            weak=[] if masks else [k for k in weak if k < n])
+        return colmap_engine.Reconstruction({k: np.eye(3) for k in range(n)})
 
     monkeypatch.setattr(colmap_engine, "reconstruct", fake)
     monkeypatch.setattr(background, "still_background", lambda *a: still)
@@ -203,8 +201,6 @@ def _region_calls(tmp_path, monkeypatch, registered, masks: bool, still: bool,
     photo_set = load_photo_set(tmp_path, box="whole")
     with progress(quiet=True) as bar:
         recon, _ = api._reconstruction(photo_set, None, 0, bar, auto=not masks)
-    if out is not None:
-        out.append(recon)
     return calls, len(recon.rotations), photo_set
 
 
@@ -224,21 +220,6 @@ def test_a_walk_around_short_of_photos_tries_the_masks_and_keeps_the_larger(tmp_
     calls, _, _ = _region_calls(tmp_path / "d", monkeypatch, lambda b, m: 2, masks=True,
                                 still=True)
     assert calls == ["masks"]  # a turntable: the objects only, from the start
-
-
-def test_weak_cameras_past_the_masks_pipeline_get_its_count_as_floor(tmp_path, monkeypatch):
-    """Where the whole photos place every photo but some weakly, the masks' pipeline (the
-    floor's reference) runs too; its count bounds what the learned check may drop."""
-    got: list = []
-    calls, kept, _ = _region_calls(tmp_path / "a", monkeypatch, lambda b, m: 1 if m else 4,
-                                   masks=True, still=False, weak=[2, 3], out=got)
-    assert calls == ["whole", "masks"] and kept == 4 and got[-1].floor == 1
-    calls, kept, _ = _region_calls(tmp_path / "b", monkeypatch, lambda b, m: 4, masks=True,
-                                   still=False, weak=[3], out=got)
-    assert calls == ["whole", "masks"] and got[-1].floor == 4  # the masks' own count: no drop
-    calls, _, _ = _region_calls(tmp_path / "c", monkeypatch, lambda b, m: 4, masks=False,
-                                still=False, weak=[3], out=got)
-    assert calls == ["whole"] and got[-1].floor is None  # no masks: the whole photos are it
 
 
 def test_automatic_boxes_wait_for_a_border_that_may_stand_still(tmp_path, monkeypatch):

@@ -131,22 +131,3 @@ def test_the_hybrid_places_contradicted_cameras_like_unregistered_ones(monkeypat
     assert res.settings["colmap_contradicted"] == [2] and res.settings["new"] == [2]
     assert unchecked.settings["colmap_contradicted"] == [] and unchecked.settings["new"] == []
 
-
-
-def test_without_check_the_floor_bounds_the_drops(monkeypatch):
-    """By default weak cameras go only down to `Reconstruction.floor` (what COLMAP's own
-    pipeline registers), the most contradicted first; with no floor none goes."""
-    from relpose_cli.model.relpose import tiny_model
-
-    model = tiny_model(32).eval()
-    images = torch.randn(5, 3, 32, 32, generator=torch.Generator().manual_seed(0))
-    cams = {k: TRUTH[k].numpy() for k in range(5)}
-    monkeypatch.setattr(lc, "contradicted_cameras", lambda scorer, cams, weak: [4, 2, 3])
-    table = SolveOptions(grid_level=2, coarse_level=1, top_cells=8)
-    dropped = {}
-    with torch.no_grad():
-        for floor in (None, 5, 3, 0):
-            recon = Reconstruction(cams, 500.0, weak=[2, 3, 4], floor=floor)
-            dropped[floor] = pl.colmap_hybrid_rotations(model, images, recon, table).settings[
-                "colmap_contradicted"]
-    assert dropped == {None: [], 5: [], 3: [4, 2], 0: [4, 2, 3]}

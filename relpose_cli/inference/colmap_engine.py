@@ -87,10 +87,6 @@ class Reconstruction:
     # the focal the calibration's check mapper refined on its own (`Calibration.bundle_adjusted`)
     bundle_adjusted_focal: float | None = None
     weak: list[int] = field(default_factory=list)  # registered, not well supported (`supported`)
-    # what COLMAP's own pipeline registers on these photos where this reconstruction went past
-    # it (the whole photos of a set whose reference is its masks): the learned check may drop
-    # weak cameras down to it, no further; None: nothing may be dropped (`api._reconstruction`)
-    floor: int | None = None
     counts: dict[str, int] = field(default_factory=dict)  # images each mapper registered
     verified_edges: int = 0  # general two-view edges with >= focal_calibration.MIN_INLIERS
     # each registered image's focal in photo pixels (its camera's: one per size and EXIF model)

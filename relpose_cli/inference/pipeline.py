@@ -216,12 +216,8 @@ def colmap_hybrid_rotations(
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
     weak = [k for k in recon.weak if k in registered]
-    # opts.check: any weak camera; else only down to what COLMAP's own pipeline registers
-    floor = getattr(recon, "floor", None)
-    room = len(registered) if opts.check else (
-        0 if floor is None else len(registered) - floor)
-    contradicted = (learned_check.contradicted_cameras(scorer, registered, weak)[:room]
-                    if room > 0 and weak and len(registered) >= MIN_REGISTERED else [])
+    contradicted = (learned_check.contradicted_cameras(scorer, registered, weak)
+                    if opts.check and weak and len(registered) >= MIN_REGISTERED else [])
     extra = {"geometry": "auto", "colmap_mapper": recon.mapper,
              "colmap_counts": dict(recon.counts),  # images each mapper registered
              "colmap_registered": len(registered),
