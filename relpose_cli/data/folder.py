@@ -118,11 +118,11 @@ def _list_images(folder: Path) -> list[Path]:
 
 
 def _check_duplicates(paths: list[Path]) -> None:
-    import hashlib  # only where two files share a size (4 ms to import)
-
     sizes = [p.stat().st_size for p in paths]  # only files of one size can hold the same image
     seen: dict[str, str] = {}
     for p in (p for p, n in zip(paths, sizes, strict=True) if sizes.count(n) > 1):
+        import hashlib  # here: only where two files share a size (4 ms to import)
+
         digest = hashlib.sha1(p.read_bytes()).hexdigest()
         if digest in seen:
             raise RelposeError(f"the same image appears twice: {seen[digest]} and {p.name}")
