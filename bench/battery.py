@@ -274,8 +274,9 @@ def run(args) -> None:
 
 
 def again(args) -> None:
-    """The reference pipeline `--runs` times on one draw: whether its registrations repeat (its
-    extractor numbers the images as its threads finish, and the mappers depend on the ids)."""
+    """The reference pipeline `--runs` times on one draw: whether its registrations and Acc@30
+    repeat (its extractor numbers the images as its threads finish, and the mappers depend on
+    the ids)."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 3
@@ -289,8 +290,10 @@ def again(args) -> None:
         with tempfile.TemporaryDirectory(prefix="relpose-battery-") as tmp:
             link_draw(root, names, masks, Path(tmp) / "set")
             row = run_reference(Path(tmp) / "set", masks, R_gt, names)
-        counts.append((row["incremental"]["registered"], row["global"]["registered"]))
-    print(f"{label} N={args.n} {args.draw}: (incremental, global) registered per run {counts}")
+        counts.append(tuple(f"{row[m]['registered']} at {100 * row[m]['acc30']:.1f} %"
+                            for m in ("incremental", "global")))
+    print(f"{label} N={args.n} {args.draw}: (incremental, global) registered at Acc@30 per run "
+          f"{counts}")
 
 
 def write(path: Path, label: str, n: int, draw: str, method: str, row: dict) -> None:
