@@ -256,14 +256,18 @@ def export(
     binary: bool = False,
     source: str | Path | None = None,
     points: bool = True,
+    gt: str | Path | None = None,
+    thumb: int = 256,
 ) -> Path:
     """Write `cameras` for another tool -> the path written.
 
     to: json (cams.json) | colmap (a model folder: text, or `binary`; `shared_camera`: one
     camera for all images) | ply (camera frusta) | nerfstudio (transforms.json, file paths
-    relative to `images_root`) | plot (PNG; thumbnails from `images_root`) | html (a page with
-    the frusta, each photo and its box: photos from `images_root`, else beside `source`, the
-    cams.json whose boxes it shows). scale: frustum size (default from the camera spread).
+    relative to `images_root`) | plot (PNG; thumbnails from `images_root`) | html (the viewer:
+    each photo on its frustum, `thumb` px on its long side, from `images_root`, else beside
+    `source`, the cams.json whose boxes, sources and points it shows; the ground truth from
+    `gt`, else the set folder's cameras_gt.json). scale: frustum size (default from the camera
+    spread).
     colmap with a cams.json `source`: one camera per camera group of its images and, when
     `points` and `relpose solve` kept the geometry's model beside it (`<stem>.sparse/`), the 2D
     points and points3D triangulated with the cameras (`export.points.colmap_extras`).
@@ -295,27 +299,28 @@ def export(
         thumbs = load_thumbnails(cameras, root) if root is not None else None
         return write_plot(cameras, out, scale=scale, thumbnails=thumbs)
     if to == "html":
-        return _write_html(cameras, out, scale, root, Path(source) if source else None)
+        return _write_html(cameras, out, scale, root, Path(source) if source else None,
+                           Path(gt) if gt is not None else None, thumb, points)
     raise RelposeError(f"unknown export {to!r}; choose one of {', '.join(EXPORTS)}")
 
 
 def _write_html(cams: Cameras, out: Path, scale: float | None, images_root: Path | None,
-                source: Path | None) -> Path:
-    """The HTML viewer with each photo's thumbnail and box beside the frusta."""
-    from relpose_cli.export.html import write_html
-    from relpose_cli.export.json_io import read_image_boxes
-    from relpose_cli.export.plots import load_thumbnails
+                source: Path | None, gt: Path | None, thumb: int, points: bool) -> Path:
+    """The viewer page with the photos on their frusta, the points, and the ground truth."""
+    from relpose_cli.export.html import page_inputs, write_html
 
     if images_root is not None and not images_root.is_dir():
         raise RelposeError(f"--images-root {images_root} is not a folder")
-    boxes = read_image_boxes(source) if source is not None and source.is_file() else {}
-    root = images_root if images_root is not None else (
-        source.parent if source is not None and source.is_file() else None)
-    thumbs = load_thumbnails(cams, root, max_side=256) if root is not None else {}
-    if len(thumbs) < len(cams):
-        logger.info("photos found for %d of %d cameras in %s (see --images-root)",
-                    len(thumbs), len(cams), root)
-    return write_html(cams, out, scale=scale, thumbnails=thumbs, boxes=boxes)
+    if gt is not None and not gt.is_file():
+        raise RelposeError(f"ground-truth file not found: {gt}")
+    if thumb < 16:
+        raise RelposeError(f"--thumb must be at least 16 px, got {thumb}")
+    inputs = page_inputs(cams, source, images_root, gt=gt, thumb=thumb, points=points)
+    named = images_root if images_root is not None else source
+    if named is not None and named.name == "images":
+        named = named.parent
+    title = f"relpose: {named.name}" if named is not None else "relpose cameras"
+    return write_html(cams, out, scale=scale, title=title, inputs=inputs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -381,13 +386,10 @@ def gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
     keep = [k for k, n in enumerate(photo_set.names) if n in photo_set.gt]
     if len(keep) < 2:
         return None
+    from relpose_cli.geometry.rotations_np import relative_errors_deg
+
     R_gt = np.stack([photo_set.gt[photo_set.names[k]].R for k in keep])
-    Rp = np.asarray(R, np.float64)[keep]
-    i, j = (a.ravel() for a in np.meshgrid(range(len(keep)), range(len(keep)), indexing="ij"))
-    i, j = i[i != j], j[i != j]
-    M = np.swapaxes(Rp[j] @ np.swapaxes(Rp[i], 1, 2), 1, 2) @ (R_gt[j] @ np.swapaxes(R_gt[i], 1, 2))
-    cos = np.clip((np.trace(M, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    errors = np.degrees(np.arccos(cos))
+    errors = relative_errors_deg(np.asarray(R, np.float64)[keep], R_gt)
     return {t: float(np.mean(errors < t)) for t in (15.0, 30.0)}  # strictly, as metrics.accuracy
 
 

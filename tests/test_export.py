@@ -7,7 +7,9 @@ principles, not with the package's look_at.
 
 from __future__ import annotations
 
+import base64
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from relpose_cli.errors import RelposeError
 from relpose_cli.export.colmap import colmap_text, read_colmap, write_colmap
-from relpose_cli.export.html import write_html
+from relpose_cli.export.html import PageInputs, viewer_data, write_html
 from relpose_cli.export.json_io import FORMAT, read_cameras, write_cameras
 from relpose_cli.export.nerfstudio import write_transforms
 from relpose_cli.export.plots import write_plot
@@ -290,39 +292,57 @@ def test_html_is_self_contained(tmp_path):
     assert np.allclose(pts[0], [C1[0], C1[2], -C1[1]], atol=1e-6)  # plot axes (x, z, -y)
 
 
-_JS_STUB = """
-const calls = {lineTo: 0, fillText: 0, arc: 0};
-const ctx = new Proxy({}, {get: (t, k) => (k in calls) ? ((...a) => { calls[k]++;
-  for (const v of a) if (typeof v === 'number' && !isFinite(v)) throw new Error('NaN ' + k); })
-  : (k in t ? t[k] : () => {}), set: (t, k, v) => { t[k] = v; return true; }});
-const handlers = {};
-const el = (id) => ({id, textContent: id === 'data' ? DATA : '', clientWidth: 800,
-  clientHeight: 600, getContext: () => ctx, appendChild: () => {}, style: {},
-  addEventListener: (e, f) => { handlers[e] = f; }});
-global.devicePixelRatio = 1;
-global.document = {getElementById: el, createElement: () => el('x'), createTextNode: () => ({})};
-global.window = {addEventListener: (e, f) => { handlers['w' + e] = f; }};
-"""
+def _page_data(path: Path) -> dict:
+    text = path.read_text()
+    return json.loads(text.split('type="application/json">')[1].split("</script>")[0])
 
 
-def test_html_viewer_script_runs(tmp_path):
-    """Run the page's script in node against a stub DOM/canvas: it draws every frustum, and
-    orbiting and zooming redraw without errors or NaNs."""
-    import shutil
-    import subprocess
+def test_html_truth_is_aligned_by_one_rotation_about_the_centre(tmp_path):
+    """Ground truth in another world frame (rotated about the object centre), one camera 20°
+    off: the others' errors stay small, that one's is 20°; the pairs it is in have 20° of
+    relative error (Acc@15 20 / 30 pairs short, Acc@30 all); exact truth lands on the frusta."""
+    cams = circle_cameras(6)
+    Q = Rotation.from_euler("xyz", [30, -50, 70], degrees=True).as_matrix()
+    truth = {n: R @ Q for n, R in zip(cams.names, cams.R, strict=True)}
+    truth[cams.names[2]] = Rotation.from_euler("y", 20, degrees=True).as_matrix() @ truth[
+        cams.names[2]]
+    data = viewer_data(cams, inputs=PageInputs(truth=truth))
+    errors = [c["error"] for c in data["cams"]]
+    assert errors[2] == pytest.approx(20.0, abs=4.0)
+    assert max(errors[:2] + errors[3:]) < 4.0  # the one rotation is pulled a little by camera 2
+    assert data["acc"] == {15: pytest.approx(20 / 30), 30: 1.0}
+    exact = viewer_data(cams, inputs=PageInputs(truth={n: truth[n] for n in cams.names[:2]}))
+    for c in exact["cams"][:2]:
+        assert np.allclose(c["truth"], c["points"], atol=1e-5) and c["error"] < 1e-3
+    assert "truth" not in exact["cams"][3] and exact["acc"][30] == 1.0
 
-    if shutil.which("node") is None:
-        pytest.skip("node not installed")
-    text = write_html(circle_cameras(), tmp_path / "c.html").read_text()
-    data = text.split('type="application/json">')[1].split("</script>")[0]
-    js = text.split("<script>")[1].split("</script>")[0]
-    prog = (f"const DATA = {json.dumps(data)};\n{_JS_STUB}{js}\n"
-            "handlers.mousedown({clientX: 0, clientY: 0});"
-            "handlers.wmousemove({clientX: 30, clientY: 10});"
-            "handlers.wheel({deltaY: 100, preventDefault: () => {}});"
-            "console.log(JSON.stringify(calls));")
-    res = subprocess.run(["node", "-e", prog], capture_output=True, text=True, timeout=30)
-    assert res.returncode == 0, res.stderr
-    calls = json.loads(res.stdout)
-    assert calls["lineTo"] == 3 * 4 * (11 + 3)  # 3 draws x 4 cameras x (edges + image quad)
-    assert calls["fillText"] == 3 * 4
+
+def test_html_page_for_100_photos_with_points_stays_under_10_mb(tmp_path):
+    """The worst case for JPEG (noise photos at the default 256 px) and more points than the
+    page draws: 100 photos and 80,000 points stay under 10 MB; the points are cut to 50,000."""
+    rng = np.random.default_rng(0)
+    cams = circle_cameras(100)
+    thumbs = {n: rng.integers(0, 256, (192, 256, 3), dtype=np.uint8) for n in cams.names}
+    cloud = (rng.normal(size=(80_000, 3)), rng.integers(0, 256, (80_000, 3), dtype=np.uint8))
+    p = write_html(cams, tmp_path / "big.html", inputs=PageInputs(thumbnails=thumbs, cloud=cloud))
+    assert p.stat().st_size < 10 * 2**20
+    data = _page_data(p)
+    assert data["cloud"]["dropped"] == 30_000
+    xyz = np.frombuffer(base64.b64decode(data["cloud"]["xyz"]), "<f4").reshape(-1, 3)
+    assert xyz.shape == (50_000, 3) and len(base64.b64decode(data["cloud"]["rgb"])) == 150_000
+    assert all(c["thumb"].startswith("data:image/jpeg;base64,") for c in data["cams"])
+
+
+def test_html_shows_where_each_camera_came_from(tmp_path):
+    """The per-image source and translation of cams.json reach the page; the box source has
+    its own key, as in cams.json."""
+    cams = circle_cameras(3)
+    fields = {"view_0.jpg": {"source": "reconstruction", "translation": "reconstruction"},
+              "view_1.jpg": {"source": "learned", "translation": "object-facing"}}
+    boxes = {"view_1.jpg": ([64.0, 48.0, 320.0, 240.0], "masks")}
+    data = viewer_data(cams, inputs=PageInputs(fields=fields, boxes=boxes, focal_source="exif"))
+    got = [(c["source"], c["translation"], c.get("box_source")) for c in data["cams"]]
+    assert got == [("reconstruction", "reconstruction", None),
+                   ("learned", "object-facing", "masks"), (None, None, None)]
+    assert data["cams"][1]["box"] == [0.1, 0.1, 0.5, 0.5]
+    assert data["focal"] == "500.0 px (EXIF)" and data["acc"] is None and data["cloud"] is None

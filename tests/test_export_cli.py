@@ -117,3 +117,40 @@ def test_cli_errors(tmp_path, cams_json):
     assert not out.exists() and not (tmp_path / "m").exists()
     leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
     assert leftovers == []
+
+
+def test_export_html_warns_and_goes_on_without_photos_or_a_model(tmp_path, cams_json, caplog):
+    """A cams.json alone: the page with frusta only and one warning line; a kept model that
+    belongs to other photos: the page without points and one warning line."""
+    from relpose_cli.inference.sparse_model import SparseImage, SparseModel, write_sparse
+
+    out = tmp_path / "v.html"
+    res = run(cams_json, "--to", "html", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert [r.getMessage() for r in caplog.records] == [
+        f"4 of 4 cameras have no photo in {tmp_path}: drawn without (see --images-root)"]
+    caplog.clear()
+    stranger = SparseImage(name="other.jpg", camera=("PINHOLE", 640, 480, (500.0, 500.0, 320.0,
+                                                                            240.0)),
+                           R=np.eye(3), t=np.zeros(3), xy=np.zeros((0, 2)),
+                           point3D=np.zeros(0, np.int64))
+    write_sparse(SparseModel(images=[stranger]), tmp_path / "cams.sparse")
+    res = run(cams_json, "--to", "html", "--out", out, "--force")
+    assert res.exit_code == 0, res.output
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 2 and warned[1].startswith("the page has no points: ")
+    page = out.read_text()
+    assert '"cloud": null' in page
+
+
+def test_export_html_options_are_checked(tmp_path, cams_json):
+    _assert_clean_error(run(cams_json, "--to", "html", "--out", tmp_path / "v.html", "--gt",
+                            tmp_path / "none.json"), "ground-truth file not found")
+    _assert_clean_error(run(cams_json, "--to", "ply", "--out", tmp_path / "v.ply", "--thumb",
+                            "64"), "only apply to --to html")
+    _assert_clean_error(run(cams_json, "--to", "html", "--out", tmp_path / "v.html", "--thumb",
+                            "4"), "at least 16 px")
+    (tmp_path / "bad_gt.json").write_text("{}")
+    _assert_clean_error(run(cams_json, "--to", "html", "--out", tmp_path / "v.html", "--gt",
+                            tmp_path / "bad_gt.json"), "frames")
+    assert not (tmp_path / "v.html").exists() and not (tmp_path / "v.ply").exists()

@@ -1,6 +1,7 @@
 """Points and translations from the geometry: a rendered walk-around (a textured object in a
 textured room), reconstructed by pycolmap, exported with its points and read back."""
 
+import base64
 import json
 import math
 from pathlib import Path
@@ -243,7 +244,7 @@ def test_solve_keeps_points_for_colmap(walk_around, tmp_path):
     folder, names, _, _ = walk_around
     out = tmp_path / "cams.json"
     res = CliRunner().invoke(app, ["solve", str(folder), "--out", str(out), "-q", "--colmap",
-                              str(tmp_path / "sparse")])
+                              str(tmp_path / "sparse"), "--html", str(tmp_path / "view.html")])
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
     kinds = [im["translation"] for im in doc["images"]]
@@ -254,6 +255,11 @@ def test_solve_keeps_points_for_colmap(walk_around, tmp_path):
     assert rec.num_points3D() > 100 and rec.compute_mean_reprojection_error() < 2.0
     C = np.array([-np.array(im["R_cam_from_world"]).T @ im["t"] for im in doc["images"]])
     assert np.allclose(np.linalg.norm(C, axis=1).mean(), 1.0, atol=1e-6)  # mean distance d
+    # the viewer has the same points, in cams.json's frame: about the object, inside the cameras
+    page = (tmp_path / "view.html").read_text()
+    cloud = json.loads(page.split('type="application/json">')[1].split("</script>")[0])["cloud"]
+    xyz = np.frombuffer(base64.b64decode(cloud["xyz"]), "<f4").reshape(-1, 3)
+    assert len(xyz) == rec.num_points3D() and np.median(np.linalg.norm(xyz, axis=1)) < 0.9
     # geometry off afterwards: the stale model goes
     res = CliRunner().invoke(app, ["solve", str(folder), "--out", str(out), "-q",
                                    "--geometry", "off"])

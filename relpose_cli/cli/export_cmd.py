@@ -74,8 +74,8 @@ def command(
     ] = None,
     points: Annotated[
         bool, typer.Option("--points/--no-points",
-                           help="colmap: the 2D and 3D points of the photos' geometry, when "
-                                "`relpose solve` kept its model beside cams.json "
+                           help="colmap, html: the 2D and 3D points of the photos' geometry, "
+                                "when `relpose solve` kept its model beside cams.json "
                                 "(<stem>.sparse/).")
     ] = True,
     images_root: Annotated[
@@ -84,6 +84,14 @@ def command(
                                            "relative to it; plot, html: thumbnails from it "
                                            "(html default: beside cams.json)."),
     ] = None,
+    gt: Annotated[
+        Path | None,
+        typer.Option("--gt", help="html: ground-truth cameras_gt.json drawn beside the estimate "
+                                  "(default: the photo folder's, if any)."),
+    ] = None,
+    thumb: Annotated[
+        int, typer.Option("--thumb", help="html: photo size on the page, px on the long side.")
+    ] = 256,
 ) -> None:
     """Export cameras (cams.json) to COLMAP, PLY frusta, nerfstudio, a PNG plot or HTML."""
     kind = from_.lower()
@@ -98,11 +106,14 @@ def command(
         raise RelposeError(f"unknown output format {to!r} (choose from {', '.join(WRITERS)})")
     if (shared_camera or binary) and to != "colmap":
         raise RelposeError("--shared-camera and --binary only apply to --to colmap")
+    if (gt is not None or thumb != 256) and to != "html":
+        raise RelposeError("--gt and --thumb only apply to --to html")
     if scale is not None and not scale > 0:
         raise RelposeError(f"--scale must be positive, got {scale}")
     cams = _read(source, kind)
     _check_out(out, to, force)
     path = api.export(cams, to, out, scale=scale, images_root=images_root,
                       shared_camera=shared_camera, binary=binary,
-                      source=source if kind == "json" else None, points=points)
+                      source=source if kind == "json" else None, points=points, gt=gt,
+                      thumb=thumb)
     console.print(f"wrote {to} ({len(cams)} cameras) to {path}", highlight=False)

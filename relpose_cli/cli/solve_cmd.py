@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 from rich.table import Table
 
@@ -26,7 +25,7 @@ def _check_parent(path: Path | None, what: str) -> None:
 
 
 def _report(cams, acc: dict[float, float] | None, focal_source: str) -> None:
-    from relpose_cli.geometry.cameras import DEFAULT_FOV_DEG
+    from relpose_cli.geometry.cameras import describe_focal
     from relpose_cli.geometry.rotations_np import yaw_pitch_roll
 
     ypr = yaw_pitch_roll(cams.R)  # R = Ry(yaw) Rx(pitch) Rz(roll)
@@ -38,11 +37,7 @@ def _report(cams, acc: dict[float, float] | None, focal_source: str) -> None:
         table.add_row(str(k), name, f"{y:.1f}", f"{p:.1f}", f"{r:.1f}",
                       f"{cams.confidence[k]:.2f}")
     console.print(table)
-    f = sorted(set(np.round(cams.focal, 1).tolist()))  # not np.unique: it imports numpy.ma
-    shown = f"{f[0]:.1f} px" if len(f) == 1 else f"{f[0]:.1f}–{f[-1]:.1f} px"
-    sources = {"option": "--focal", "exif": "EXIF", "colmap": "COLMAP self-calibration",
-               "default": f"default {DEFAULT_FOV_DEG:g}° field of view"}
-    console.print(f"focal: {shown} ({sources[focal_source]})", highlight=False)
+    console.print(f"focal: {describe_focal(cams.focal, focal_source)}", highlight=False)
     if acc is not None:
         console.print(
             f"ground truth: Acc@15 {100 * acc[15.0]:.1f}%  Acc@30 {100 * acc[30.0]:.1f}% "
@@ -94,6 +89,13 @@ def command(
         Path | None, typer.Option(help="Also write a COLMAP text model into this folder.")
     ] = None,
     ply: Annotated[Path | None, typer.Option(help="Also write camera frusta as PLY.")] = None,
+    html: Annotated[
+        Path | None, typer.Option(help="Also write the viewer page: the photos on their "
+                                       "cameras, the points, where each camera came from.")
+    ] = None,
+    thumb: Annotated[
+        int, typer.Option("--thumb", help="--html: photo size on the page, px on the long side.")
+    ] = 256,
     register: Annotated[
         Path | None,
         typer.Option(help="Existing cams.json: keep its cameras fixed and add the new images."),
@@ -125,7 +127,7 @@ def command(
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress or table.")] = False,
 ) -> None:
-    """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY)."""
+    """Recover camera rotations of the photos in DIR and write cams.json (+ COLMAP / PLY / HTML)."""
     from relpose_cli import api
     from relpose_cli.data.folder import image_boxes, write_bboxes
     from relpose_cli.data.video import frames_folder, is_video
@@ -139,6 +141,9 @@ def command(
     _check_parent(out, "output")
     _check_parent(save_boxes, "box file")
     _check_parent(ply, "PLY file")
+    _check_parent(html, "HTML file")
+    if thumb < 16:
+        raise RelposeError(f"--thumb must be at least 16 px, got {thumb}")
     _check_parent(colmap, "COLMAP folder")
     if colmap is not None and colmap.exists() and not colmap.is_dir():
         raise RelposeError(f"--colmap {colmap} exists and is not a folder")
@@ -159,6 +164,8 @@ def command(
         api.export(cams, "colmap", colmap, source=out)
     if ply is not None:
         api.export(cams, "ply", ply)
+    if html is not None:
+        api.export(cams, "html", html, source=out, images_root=sol.photos.root, thumb=thumb)
     if not quiet:
         _report(cams, sol.accuracy, sol.focal_source)
         console.print(f"wrote {out}", highlight=False)

@@ -174,3 +174,14 @@ def opengl_c2w_to_opencv(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     R = np.swapaxes(c2w_cv[:, :3, :3], -1, -2)
     t = -np.einsum("nij,nj->ni", R, c2w_cv[:, :3, 3])
     return R, t
+
+
+FOCAL_SOURCES = {"option": "--focal", "exif": "EXIF", "colmap": "COLMAP self-calibration",
+                 "default": f"default {DEFAULT_FOV_DEG:g}° field of view"}
+
+
+def describe_focal(focal: np.ndarray, source: str | None) -> str:
+    """'277.1 px (EXIF)', or a range where the photos' focals differ: what the solve reports."""
+    f = sorted(set(np.round(np.asarray(focal, np.float64), 1).tolist()))  # np.unique imports ma
+    shown = f"{f[0]:.1f} px" if len(f) == 1 else f"{f[0]:.1f}–{f[-1]:.1f} px"
+    return f"{shown} ({FOCAL_SOURCES.get(source or '', 'source not recorded')})"

@@ -48,3 +48,16 @@ def yaw_pitch_roll(R: np.ndarray) -> np.ndarray:
     yaw = np.arctan2(m[..., 0, 2], m[..., 2, 2])
     roll = np.arctan2(m[..., 1, 0], m[..., 1, 1])
     return np.degrees(np.stack([yaw, pitch, roll], -1))
+
+
+def relative_errors_deg(R: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
+    """Angles (degrees) between the estimated and true relative rotations R_j R_iᵀ of every
+    ordered pair i != j of (N, 3, 3) R_cam_from_world sets (the evaluation's pairwise error)."""
+    R, R_gt = np.asarray(R, np.float64), np.asarray(R_gt, np.float64)
+    n = len(R)
+    i, j = (a.ravel() for a in np.meshgrid(range(n), range(n), indexing="ij"))
+    i, j = i[i != j], j[i != j]
+    T = np.swapaxes
+    M = T(R[j] @ T(R[i], 1, 2), 1, 2) @ (R_gt[j] @ T(R_gt[i], 1, 2))
+    cos = np.clip((np.trace(M, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
