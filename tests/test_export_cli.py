@@ -120,27 +120,35 @@ def test_cli_errors(tmp_path, cams_json):
 
 
 def test_export_html_warns_and_goes_on_without_photos_or_a_model(tmp_path, cams_json, caplog):
-    """A cams.json alone: the page with frusta only and one warning line; a kept model that
-    belongs to other photos: the page without points and one warning line."""
+    """A cams.json alone: the page with frusta only and one warning line; reconstructed cameras
+    without their model, or a kept model that belongs to other photos: the page without points
+    and one more warning line."""
     from relpose_cli.inference.sparse_model import SparseImage, SparseModel, write_sparse
 
+    def warnings(*args) -> list[str]:
+        caplog.clear()
+        res = run(cams_json, "--to", "html", "--out", out, "--force", *args)
+        assert res.exit_code == 0, res.output
+        assert '"cloud": null' in out.read_text()
+        return sorted(r.getMessage() for r in caplog.records if r.levelname == "WARNING")
+
     out = tmp_path / "v.html"
-    res = run(cams_json, "--to", "html", "--out", out)
-    assert res.exit_code == 0, res.output
-    assert [r.getMessage() for r in caplog.records] == [
-        f"4 of 4 cameras have no photo in {tmp_path}: drawn without (see --images-root)"]
-    caplog.clear()
+    no_photos = f"4 of 4 cameras have no photo in {tmp_path}: drawn without (see --images-root)"
+    assert warnings() == [no_photos]
+    cams = read_cameras(cams_json)
+    write_cameras(cams, cams_json, fields=[{"source": "reconstruction",
+                                            "translation": "reconstruction"}] * 4)
+    assert warnings() == [no_photos, "the page has no points: the reconstruction's model "
+                          f"{tmp_path / 'cams.sparse'} is missing"]
     stranger = SparseImage(name="other.jpg", camera=("PINHOLE", 640, 480, (500.0, 500.0, 320.0,
                                                                             240.0)),
                            R=np.eye(3), t=np.zeros(3), xy=np.zeros((0, 2)),
                            point3D=np.zeros(0, np.int64))
     write_sparse(SparseModel(images=[stranger]), tmp_path / "cams.sparse")
-    res = run(cams_json, "--to", "html", "--out", out, "--force")
-    assert res.exit_code == 0, res.output
-    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
-    assert len(warned) == 2 and warned[1].startswith("the page has no points: ")
-    page = out.read_text()
-    assert '"cloud": null' in page
+    got = warnings()
+    assert got[0] == no_photos and got[1].startswith("the page has no points: the geometry's "
+                                                     "model") and len(got) == 2
+    assert warnings("--no-points") == [no_photos]
 
 
 def test_export_html_options_are_checked(tmp_path, cams_json):

@@ -150,3 +150,18 @@ def test_solve_html_on_the_sample_shows_ten_photos_and_the_ground_truth(browser,
     for i in range(10):
         browser.execute_script(f"window.relposeViewer.setSolo({i})")
         assert (_pixels(browser).min(axis=2) < 200).sum() > 200, i  # its photo, not just lines
+
+
+def test_hovering_a_photo_tells_its_camera(browser, colour_page):
+    """The pointer over a camera's photo: the tooltip names it, its source and confidence."""
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    _open(browser, colour_page)
+    x, y = browser.execute_script("window.relposeViewer.setSolo(1);"
+                                  "return window.relposeViewer.planeCentre(1);")
+    canvas = browser.find_element("id", "c")
+    w, h = canvas.size["width"], canvas.size["height"]
+    ActionChains(browser).move_to_element_with_offset(canvas, int(x - w / 2),
+                                                      int(y - h / 2)).perform()
+    tip = browser.find_element("id", "tip")
+    assert tip.is_displayed() and tip.text.startswith("1: view_1.jpg · learned · conf 0.52")

@@ -176,24 +176,70 @@ def _truth_file(root: Path | None, source: Path | None) -> Path | None:
     return next((p / GT_FILE for p in places if (p / GT_FILE).is_file()), None)
 
 
+def _model_points(cams: Cameras, source: Path, fields: Mapping[str, Mapping[str, Any]]
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The points of the model kept beside cams.json `source`, triangulated with its cameras
+    as `export --to colmap` does (so in cams.json's frame), or None with one warning line where
+    reconstructed cameras lack their model or it does not match."""
+    from relpose_cli.errors import RelposeError
+    from relpose_cli.export.points import colmap_extras
+    from relpose_cli.inference.sparse_model import sparse_path
+    from relpose_cli.log import logger
+
+    if not sparse_path(source).is_dir():
+        if any(f.get("translation") == "reconstruction" for f in fields.values()):
+            logger.warning("the page has no points: the reconstruction's model %s is missing",
+                           sparse_path(source))
+        return None
+    try:
+        _, pts = colmap_extras(cams, source, True)
+    except RelposeError as e:
+        logger.warning("the page has no points: %s", e)
+        return None
+    if pts is None or not pts.points:
+        return None
+    return (np.stack([p[0] for p in pts.points.values()]),
+            np.stack([p[1] for p in pts.points.values()]))
+
+
+def _truth(cams: Cameras, path: Path, asked: bool
+           ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """({name: true R}, {name: true focal at the estimate's image size}) from a cameras_gt.json;
+    a bad file is the command's error where it was `asked` for, else one warning line."""
+    from relpose_cli.data.folder import read_gt
+    from relpose_cli.errors import RelposeError
+    from relpose_cli.log import logger
+
+    try:
+        true = read_gt(path, cams.names)
+    except RelposeError as e:
+        if asked:
+            raise
+        logger.warning("the page has no ground truth: %s", e)
+        return {}, {}
+    width = dict(zip(cams.names, cams.width.tolist(), strict=True))
+    return ({n: c.R for n, c in true.items()},
+            {n: float(c.K[0, 0]) * width[n] / c.width for n, c in true.items()})
+
+
 def page_inputs(cams: Cameras, source: Path | None, images_root: Path | None,
                 gt: Path | None = None, thumb: int = THUMB_SIDE, points: bool = True
                 ) -> PageInputs:
     """Everything the page can show, read from disk: the photos (from `images_root`, else beside
-    the cams.json `source`), its boxes, fields and the points of its kept model
-    (`export.points.colmap_extras`), the ground truth (`gt`, else the set folder's). What is
-    missing or does not match is left out with one warning line (a bad `gt` is an error)."""
-    from relpose_cli.data.folder import read_gt
-    from relpose_cli.errors import RelposeError
+    the cams.json `source`), its boxes, fields and the points of its kept model, the ground
+    truth (`gt`, else the set folder's). What is missing or does not match is left out with one
+    warning line (a bad `gt` is an error); no model beside a cams.json without reconstructed
+    cameras is no loss, and says nothing."""
     from relpose_cli.export.json_io import read_image_boxes, read_image_fields
     from relpose_cli.export.plots import load_thumbnails
-    from relpose_cli.export.points import colmap_extras
     from relpose_cli.log import logger
 
     inp = PageInputs(focal_source=(cams.meta.get("solver") or {}).get("focal_source"))
     is_json = source is not None and source.is_file()
     if is_json:
         inp.boxes, inp.fields = read_image_boxes(source), read_image_fields(source)
+        if points:
+            inp.cloud = _model_points(cams, source, inp.fields)
     root = images_root if images_root is not None else (source.parent if is_json else None)
     if root is not None:
         inp.thumbnails = load_thumbnails(cams, root, max_side=thumb)
@@ -201,26 +247,7 @@ def page_inputs(cams: Cameras, source: Path | None, images_root: Path | None,
         logger.warning("%d of %d cameras have no photo%s: drawn without (see --images-root)",
                        len(cams) - len(inp.thumbnails), len(cams),
                        f" in {root}" if root is not None else "")
-    if is_json and points:
-        try:
-            _, pts = colmap_extras(cams, source, True)
-        except RelposeError as e:
-            logger.warning("the page has no points: %s", e)
-            pts = None
-        if pts is not None and pts.points:
-            inp.cloud = (np.stack([p[0] for p in pts.points.values()]),
-                         np.stack([p[1] for p in pts.points.values()]))
     found = gt if gt is not None else _truth_file(root, source if is_json else None)
     if found is not None:
-        try:
-            true = read_gt(found, cams.names)
-        except RelposeError as e:
-            if gt is not None:  # asked for: its error is the command's
-                raise
-            logger.warning("the page has no ground truth: %s", e)
-            true = {}
-        index = {n: k for k, n in enumerate(cams.names)}
-        inp.truth = {n: c.R for n, c in true.items()}
-        inp.truth_focal = {n: float(c.K[0, 0]) * float(cams.width[index[n]]) / c.width
-                           for n, c in true.items()}
+        inp.truth, inp.truth_focal = _truth(cams, found, asked=gt is not None)
     return inp
