@@ -240,7 +240,7 @@ def test_html_shows_photos_with_boxes(photos, weights, tmp_path):
     text = page.read_text()
     data = json.loads(text.split('type="application/json">')[1].split("</script>")[0])
     for cam in data["cams"]:
-        assert cam["thumb"].startswith("data:image/jpeg;base64,") and cam["source"] == "auto"
+        assert cam["thumb"].startswith("data:image/jpeg;base64,") and cam["box_source"] == "auto"
         assert 0 <= cam["box"][0] < cam["box"][2] <= 1 and 0 <= cam["box"][1] < cam["box"][3] <= 1
     res = runner.invoke(app, ["export", str(cams), "--to", "html", "--out",
                               str(tmp_path / "v2.html"), "--images-root", str(tmp_path / "no")])
