@@ -307,15 +307,14 @@ def export(
 def _write_html(cams: Cameras, out: Path, scale: float | None, images_root: Path | None,
                 source: Path | None, gt: Path | None, thumb: int, points: bool) -> Path:
     """The viewer page with the photos on their frusta, the points, and the ground truth."""
-    from relpose_cli.export.html import page_inputs, write_html
+    from relpose_cli.export.html import check_thumb, page_inputs, write_html
 
     if images_root is not None and not images_root.is_dir():
         raise RelposeError(f"--images-root {images_root} is not a folder")
     if gt is not None and not gt.is_file():
         raise RelposeError(f"ground-truth file not found: {gt}")
-    if thumb < 16:
-        raise RelposeError(f"--thumb must be at least 16 px, got {thumb}")
-    inputs = page_inputs(cams, source, images_root, gt=gt, thumb=thumb, points=points)
+    inputs = page_inputs(cams, source, images_root, gt=gt, thumb=check_thumb(thumb),
+                         points=points)
     named = images_root if images_root is not None else source
     if named is not None and named.name == "images":
         named = named.parent

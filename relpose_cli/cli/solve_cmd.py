@@ -142,8 +142,10 @@ def command(
     _check_parent(save_boxes, "box file")
     _check_parent(ply, "PLY file")
     _check_parent(html, "HTML file")
-    if thumb < 16:
-        raise RelposeError(f"--thumb must be at least 16 px, got {thumb}")
+    if html is not None:
+        from relpose_cli.export.html import check_thumb
+
+        check_thumb(thumb)
     _check_parent(colmap, "COLMAP folder")
     if colmap is not None and colmap.exists() and not colmap.is_dir():
         raise RelposeError(f"--colmap {colmap} exists and is not a folder")

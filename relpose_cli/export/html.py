@@ -49,6 +49,15 @@ class PageInputs:
     focal_source: str | None = None
 
 
+def check_thumb(px: int) -> int:
+    """The page's photo size (px on the long side), or a RelposeError for one too small."""
+    from relpose_cli.errors import RelposeError
+
+    if px < 16:
+        raise RelposeError(f"--thumb must be at least 16 px, got {px}")
+    return px
+
+
 def _thumb_uri(image: np.ndarray, quality: int = 80) -> str:
     """An (h, w, 3) uint8 thumbnail as a base64 JPEG data URI (keeps the page one file)."""
     from PIL import Image
