@@ -1,9 +1,10 @@
-"""Atomic file output: write to a temporary file beside the target, then rename over it."""
+"""Atomic file output: a temporary file (or folder) beside the target, renamed onto it."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -44,3 +45,25 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
+
+
+@contextlib.contextmanager
+def atomic_folder(folder: Path) -> Iterator[Path]:
+    """Yield a temporary folder; on success its files replace those in `folder` (created if
+    missing, other files there are left alone). On failure nothing in `folder` changes."""
+    parent = folder.parent if str(folder.parent) else Path(".")
+    if not parent.is_dir():
+        raise RelposeError(f"cannot write {folder}: folder {parent} does not exist")
+    if folder.exists() and not folder.is_dir():
+        raise RelposeError(f"cannot write a COLMAP model to {folder}: it is a file")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=parent))
+    try:
+        yield tmp
+        if not folder.exists():
+            os.rename(tmp, folder)
+        else:
+            for p in sorted(tmp.iterdir()):
+                os.replace(p, folder / p.name)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)

@@ -47,3 +47,12 @@ def test_data_package_reads_user_input_only():
     """relpose_cli.data (photo folders, CO3D, crops, sampling) does not depend on the renderer."""
     for p in (PACKAGE / "data").glob("*.py"):
         assert not _imports(p, "relpose_cli.synthetic."), p.name
+
+
+def test_sparse_model_writers_and_exports_import_no_circle():
+    """The sparse model's writers take their helpers from io / rotations_np, not from the
+    exports that import the sparse model (`export.colmap` -> `export.points` -> it)."""
+    sparse = _imports(PACKAGE / "inference" / "sparse_model.py", "relpose_cli.")
+    assert not {m for m in sparse if m.startswith("relpose_cli.export.")}, sparse
+    assert "relpose_cli.inference.sparse_model" in _imports(PACKAGE / "export" / "points.py",
+                                                            "relpose_cli.")

@@ -12,12 +12,9 @@ so an interrupted export never leaves a half-written model.
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
 import shutil
 import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +23,10 @@ from relpose_cli.errors import RelposeError
 from relpose_cli.export.points import Points, points3d_text
 from relpose_cli.geometry.cameras import Cameras
 from relpose_cli.geometry.rotations_np import matrix_to_quaternion, quaternion_to_matrix
+from relpose_cli.io import atomic_folder
 from relpose_cli.log import logger
 
 MODEL_FILES = ("cameras", "images", "points3D")
-
-
-def _quaternions(R: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) -> (N, 4) unit quaternions, scalar first, w >= 0 (numpy: no torch, no scipy)."""
-    return matrix_to_quaternion(R)
 
 
 def _fmt(x: float) -> str:
@@ -86,7 +79,7 @@ def colmap_text(cams: Cameras, shared_camera: bool = False, groups: list[int] | 
             f"{cid} PINHOLE {int(cams.width[i])} {int(cams.height[i])} {_fmt(f)} {_fmt(f)} "
             f"{_fmt(cams.width[i] / 2.0)} {_fmt(cams.height[i] / 2.0)}"
         )
-    q = _quaternions(cams.R)
+    q = matrix_to_quaternion(cams.R)  # scalar first, w >= 0
     img_lines = [
         "# Image list with two lines of data per image:",
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
@@ -110,28 +103,6 @@ def colmap_text(cams: Cameras, shared_camera: bool = False, groups: list[int] | 
         "images.txt": "\n".join(img_lines) + "\n",
         "points3D.txt": pts,
     }
-
-
-@contextlib.contextmanager
-def atomic_folder(folder: Path) -> Iterator[Path]:
-    """Yield a temporary folder; on success its files replace those in `folder` (created if
-    missing, other files there are left alone). On failure nothing in `folder` changes."""
-    parent = folder.parent if str(folder.parent) else Path(".")
-    if not parent.is_dir():
-        raise RelposeError(f"cannot write {folder}: folder {parent} does not exist")
-    if folder.exists() and not folder.is_dir():
-        raise RelposeError(f"cannot write a COLMAP model to {folder}: it is a file")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=parent))
-    try:
-        yield tmp
-        if not folder.exists():
-            os.rename(tmp, folder)
-        else:
-            for p in sorted(tmp.iterdir()):
-                os.replace(p, folder / p.name)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _pycolmap():

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from relpose_cli.errors import RelposeError
+from relpose_cli.geometry.rotations_np import matrix_to_quaternion
+from relpose_cli.io import atomic_folder
 
 SUFFIX = ".sparse"
 
@@ -115,8 +117,6 @@ def _fmt(v: float) -> str:
 
 def sparse_text(model: SparseModel) -> dict[str, str]:
     """The model as COLMAP text files: one camera per distinct (model, size, params)."""
-    from relpose_cli.export.colmap import _quaternions
-
     cam_ids: dict[tuple, int] = {}
     for im in model.images:
         cam_ids.setdefault(im.camera, len(cam_ids) + 1)
@@ -128,7 +128,7 @@ def sparse_text(model: SparseModel) -> dict[str, str]:
              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
              "#   POINTS2D[] as (X, Y, POINT3D_ID)", f"# Number of images: {len(model.images)}"]
     if model.images:
-        q = _quaternions(np.stack([im.R for im in model.images]))
+        q = matrix_to_quaternion(np.stack([im.R for im in model.images]))
     for k, im in enumerate(model.images):
         if any(ch.isspace() for ch in im.name):
             raise RelposeError(f"COLMAP cannot store image names with spaces: {im.name!r}")
@@ -150,8 +150,6 @@ def sparse_text(model: SparseModel) -> dict[str, str]:
 
 def write_sparse(model: SparseModel, folder: str | Path) -> Path:
     """Write the model as a COLMAP text model into `folder` (atomically); returns it."""
-    from relpose_cli.export.colmap import atomic_folder
-
     folder = Path(folder)
     with atomic_folder(folder) as tmp:
         for name, text in sparse_text(model).items():
