@@ -103,7 +103,8 @@ def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar,
     prior, focal_source = known_focal(photo_set, focal)
     recon = None
     if old is None and opts.geometry != "off":
-        recon, found = _reconstruction(photo_set, prior, opts.seed, bar, auto)
+        recon, found = _reconstruction(photo_set, prior, opts.seed, bar, auto,
+                                       opts.geometry_frontend())
         auto = auto and not found
     complete = recon is not None and all(k in recon.rotations for k in range(len(photo_set)))
     alone = recon is not None and (opts.geometry == "only" or complete)
@@ -391,7 +392,8 @@ def gt_accuracy(photo_set, R: np.ndarray) -> dict[float, float] | None:
     return {t: float(np.mean(errors < t)) for t in (15.0, 30.0)}  # strictly, as metrics.accuracy
 
 
-def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: bool):
+def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: bool,
+                    frontend: str | None = None):
     """(pycolmap's reconstruction of the photos, whether the automatic boxes were found).
 
     Keypoints on the whole photos, on the object only when the background stands still
@@ -401,7 +403,8 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: b
     then are the boxes found, and the reconstruction runs again on the objects where they show
     a still background. Where the photos' masks leave the whole-photo mapping short of some
     photos, it runs again inside the masks (COLMAP's pipeline with the set's masks, the
-    reference the battery holds it to) and the one registering more is kept."""
+    reference the battery holds it to) and the one registering more is kept. frontend: the
+    learned front end run where a reconstruction leaves photos out (`SolveOptions.frontend`)."""
     from relpose_cli.data.background import may_stand_still
     from relpose_cli.data.folder import add_auto_boxes, keypoint_region
     from relpose_cli.inference.colmap_engine import reconstruct
@@ -414,7 +417,7 @@ def _reconstruction(photo_set, prior: np.ndarray | None, seed: int, bar, auto: b
     def run(boxes=None, masks=None, beside=None):
         return reconstruct(photo_set.paths, photo_set.sizes, boxes, photo_set.orientations,
                            seed=seed, masks=masks, focal=start, models=photo_set.camera_models,
-                           beside=beside)
+                           beside=beside, frontend=frontend)
 
     found = []
 

@@ -40,13 +40,53 @@ def room_scene():
                          part(floor, tiles(6), 0.2)], "room")
 
 
+def _quad(corner, u, v, texture):
+    """A textured rectangle: corner + a u + b v for a, b in [0, 1], its own texture (UV)."""
+    from relpose_cli.synthetic.render import MODE_UV, Part
+
+    corner, u, v = (np.asarray(x, np.float32) for x in (corner, u, v))
+    pos = np.stack([corner, corner + u, corner + u + v, corner + v])
+    normal = np.cross(u, v)
+    normal = normal / np.linalg.norm(normal)
+    return Part(pos, np.tile(normal, (4, 1)).astype(np.float32),
+                np.array([[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], np.int32), mode=MODE_UV,
+                base_color=(1, 1, 1), uv=np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32),
+                texture=texture, specular=0.05)
+
+
+def faces_scene():
+    """A box whose six faces, the floor and four walls each carry their own texture (no two
+    surfaces alike, unlike `room_scene`'s triplanar tiles, which repeat across the faces)."""
+    from relpose_cli.synthetic.render import RenderObject
+    from relpose_cli.synthetic.textures import tex_label
+
+    rng = np.random.default_rng(1)
+
+    def tiles(n: int) -> np.ndarray:
+        return np.concatenate([np.concatenate([tex_label(rng, 96) for _ in range(n)], 1)
+                               for _ in range(n)], 0)
+
+    a, b, c = 0.45, 0.35, 0.55  # the box's half sizes
+    parts = [_quad((a, -b, -c), (0, 2 * b, 0), (0, 0, 2 * c), tiles(3)),
+             _quad((-a, b, -c), (0, -2 * b, 0), (0, 0, 2 * c), tiles(3)),
+             _quad((a, b, -c), (-2 * a, 0, 0), (0, 0, 2 * c), tiles(3)),
+             _quad((-a, -b, -c), (2 * a, 0, 0), (0, 0, 2 * c), tiles(3)),
+             _quad((-a, -b, c), (2 * a, 0, 0), (0, 2 * b, 0), tiles(3)),
+             _quad((-4, -4, -c), (8, 0, 0), (0, 8, 0), tiles(8))]
+    for k in range(4):  # walls 4 units out, each facing the box
+        t = k * np.pi / 2
+        d, side = np.array([np.cos(t), np.sin(t), 0]), np.array([-np.sin(t), np.cos(t), 0])
+        parts.append(_quad(4 * d - 4 * side + (0, 0, -c), 8 * side, (0, 0, 4), tiles(6)))
+    return RenderObject(parts, "faces")
 
 
 def render_walk(folder, views: int, width: int, height: int, focal: float, distance: float,
-                step_deg: float, elevation_deg) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """`views` views of `room_scene` walking around the box, `step_deg` apart in azimuth at
-    elevation_deg(k) degrees, saved as folder/view_K.png -> (names, R (V, 3, 3), t (V, 3));
-    skips the test without headless GL."""
+                step_deg: float, elevation_deg, scene=None, azimuths=None
+                ) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """`views` views of `room_scene` (or `scene()`) walking around the box, `step_deg` apart
+    in azimuth (or at `azimuths`, degrees) at elevation_deg(k) degrees, saved as
+    folder/view_K.png -> (names,
+    R (V, 3, 3), t (V, 3)); skips the test without headless GL."""
     import math
 
     import pytest
@@ -56,12 +96,13 @@ def render_walk(folder, views: int, width: int, height: int, focal: float, dista
         from relpose_cli.synthetic.render import Camera, Lights, get_renderer
 
         renderer = get_renderer()
-        scene = room_scene()
+        scene = (scene or room_scene)()
     except Exception as e:  # noqa: BLE001 - no headless GL here
         pytest.skip(f"cannot render: {e}")
     names, Rs, ts = [], [], []
     for k in range(views):
-        az, el = math.radians(step_deg * k), math.radians(elevation_deg(k))
+        az = math.radians(step_deg * k if azimuths is None else azimuths[k])
+        el = math.radians(elevation_deg(k))
         C = distance * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
                                  math.sin(el)])
         R = look_at(C)

@@ -17,10 +17,11 @@ from relpose_cli.eval.evaluate import GEOMETRY_METHODS, Estimator, Views
 from relpose_cli.inference.options import SolveOptions
 
 
-def reconstruct_frames(frames: list[np.ndarray], boxes: np.ndarray | None, seed: int = 0):
+def reconstruct_frames(frames: list[np.ndarray], boxes: np.ndarray | None, seed: int = 0,
+                       frontend: str | None = None):
     """`colmap_engine.reconstruct` of in-memory frames (written as PNGs to a temporary folder),
     keypoints where `relpose solve` takes them: inside the boxes only when the background
-    stands still (`folder.keypoint_region`)."""
+    stands still (`folder.keypoint_region`); frontend: `SolveOptions.geometry_frontend()`."""
     import tempfile
 
     from PIL import Image
@@ -36,7 +37,8 @@ def reconstruct_frames(frames: list[np.ndarray], boxes: np.ndarray | None, seed:
         sizes = [(f.shape[1], f.shape[0]) for f in frames]
         if boxes is not None and not still_background(paths, sizes, list(boxes)):
             boxes = None
-        return reconstruct(paths, sizes, None if boxes is None else list(boxes), seed=seed)
+        return reconstruct(paths, sizes, None if boxes is None else list(boxes), seed=seed,
+                           frontend=frontend)
 
 
 def model_estimator(
@@ -80,7 +82,8 @@ def model_estimator(
             from relpose_cli.inference.pipeline import colmap_hybrid_rotations
 
             frames = needs(views.frames, method, "full frames (Views.frames)")
-            recon = reconstruct_frames(frames, views.boxes, views.seed)
+            recon = reconstruct_frames(frames, views.boxes, views.seed,
+                                       opts.geometry_frontend())
             if GEOMETRY_METHODS[method] == "only":
                 return colmap_only_rotations(recon, len(frames)).rotations
             net = needs(model, method, "a RelPose model (--weights)")

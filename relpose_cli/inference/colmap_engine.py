@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -70,6 +71,11 @@ MIN_EDGE_INLIERS = 30
 # (the boxes take soft masks above images.MASK_THRESHOLD, CO3D's 0.4: on CO3D's soft masks the
 # extra rim lost the backpack's 3 photos that COLMAP registers with the half-scale masks)
 FEATURE_MASK_THRESHOLD = 0.5
+# The mappers run on the learned matches: the incremental one only. On four renders where SIFT
+# left the fourth view (60° past the third) out, the global mapper registered it 75-82° wrong
+# twice and the incremental one right (1.2-1.3°) twice and not at all twice (the issue's
+# hloc-style run: the global mapper right on 13 % of an apple video's pairs).
+LEARNED_MAPPERS = ("incremental",)
 # Keep the largest model (cameras, 2D points, coloured 3D points) for the exports' points
 KEEP_MODEL = True
 
@@ -94,6 +100,9 @@ class Reconstruction:
     # the model itself (`sparse_model.SparseModel`: every registered image's camera, pose and
     # 2D points, the 3D points with colour and track), for points in the exports; None without
     sparse: object | None = None
+    # the learned front end's run where SIFT left photos out (`learned_geometry`: its name,
+    # pairs, seconds per step); empty where it did not run
+    learned: dict = field(default_factory=dict)
 
 
 def extraction_threads(n: int, cores: int | None = None) -> int:
@@ -156,7 +165,8 @@ def _largest(maps: dict, index: dict[str, int], edges: Sequence[tuple[int, int, 
 
 def _map(pycolmap, shared: Path, apart: Path, images: Path, out: Path, index: dict[str, int],
          edges: Sequence[tuple[int, int, int]], scales: Sequence[tuple[float, float]],
-         seed: int) -> dict[str, tuple[Reconstruction, object | None]]:
+         seed: int, mappers: Sequence[str] = MAPPERS
+         ) -> dict[str, tuple[Reconstruction, object | None]]:
     """{label: (`Reconstruction`, pycolmap model)} of the MAPPERS on the `shared` cameras'
     database and, where they leave photos out and the photos share cameras, again on `apart`,
     the same matches with COLMAP's own camera per image ("incremental/per-image"). Once one
@@ -169,7 +179,7 @@ def _map(pycolmap, shared: Path, apart: Path, images: Path, out: Path, index: di
     for database, suffix in ((shared, ""), (apart, "/per-image")):
         if suffix and (database == shared or complete()):
             break
-        for mapper in MAPPERS:
+        for mapper in mappers:
             if complete():
                 break
             label = mapper + suffix
@@ -185,12 +195,14 @@ def _map(pycolmap, shared: Path, apart: Path, images: Path, out: Path, index: di
 
 def choose(results: dict[str, tuple[Reconstruction, object | None]]
            ) -> tuple[Reconstruction, object | None]:
-    """The mapper result to keep: the one registering more images; on a tie the shared camera
-    before a camera per image and the incremental mapper before the global one (on 50 frames
-    of a figurine video both registered 49, the global one right on 0.54 of the pairs, the
-    incremental one on all). `counts` records what each registered."""
+    """The mapper result to keep: the one registering more images; on a tie SIFT's matches
+    before the learned ones ("+" in the label), the shared camera before a camera per image
+    and the incremental mapper before the global one (on 50 frames of a figurine video both
+    registered 49, the global one right on 0.54 of the pairs, the incremental one on all).
+    `counts` records what each registered."""
     counts = {m: len(r.rotations) for m, (r, _) in results.items()}
-    mapper = max(results, key=lambda m: (counts[m], "/" not in m, m.startswith("incremental")))
+    mapper = max(results, key=lambda m: (counts[m], "+" not in m, "/" not in m,
+                                         m.startswith("incremental")))
     best, model = results[mapper]
     best.counts = counts
     return best, model
@@ -226,6 +238,39 @@ def _general_edges(pycolmap, database: Path, index: dict[str, int]) -> list[tupl
             i1, i2 = pycolmap.pair_id_to_image_pair(pair_id)
             edges.append((index[names[i1]], index[names[i2]], len(geometry.inlier_matches)))
     return edges
+
+
+def _learned(pycolmap, frontend: str, apart: Path, tmp: Path, images: Path, masks: Path | None,
+             names: Sequence[str], groups: Sequence[int], index: dict[str, int],
+             registered: Sequence[int], scales, seed: int, results: dict) -> dict:
+    """The learned front end's matches joined to SIFT's (`learned_geometry`), then the
+    LEARNED_MAPPERS, their results added to `results` as "<mapper>+<frontend>"; returns its timings
+    (empty, after one warning, where it could not run)."""
+    from relpose_cli.inference.colmap_images import copy_matched, share_cameras
+    from relpose_cli.inference.learned_geometry import learned_database
+
+    start = time.perf_counter()
+    apart2 = tmp / "learned.db"
+    stats = learned_database(pycolmap, frontend, apart, apart2, images, masks, names,
+                             registered, seed)
+    if stats is None:
+        return {}
+    db2 = apart2
+    if len(set(groups)) < len(groups):
+        db2 = tmp / "learned-shared.db"
+        share_cameras(pycolmap, apart2, db2, groups)
+        copy_matched(pycolmap, apart2, db2)
+    mapped = time.perf_counter()
+    edges = _general_edges(pycolmap, db2, index)
+    more = _map(pycolmap, db2, apart2, images, tmp / "sparse-learned", index, edges, scales,
+                seed, LEARNED_MAPPERS)
+    for label, (rec, _) in more.items():
+        rec.mapper = f"{label}+{frontend}"  # cams.json's colmap_mapper says which matches
+        results[rec.mapper] = more[label]
+    stats.update(map_s=time.perf_counter() - mapped, total_s=time.perf_counter() - start,
+                 counts={label: len(r.rotations) for label, (r, _) in more.items()})
+    logger.info("learned front end %s: %s", frontend, stats)
+    return stats
 
 
 def _box_mask(box, w: int, h: int) -> np.ndarray:
@@ -283,6 +328,7 @@ def reconstruct(
     focal: float | None = None,
     models: Sequence[str] | None = None,
     beside: Callable[[], object] | None = None,
+    frontend: str | None = None,
 ) -> Reconstruction:
     """Reconstruct the photos `paths` (displayed sizes `sizes`, optional object boxes in
     displayed pixels). Photos with an EXIF rotation are handed to COLMAP as displayed, so its
@@ -295,7 +341,9 @@ def reconstruct(
     without it the focal is self-calibrated from the view graph (`focal_calibration`) before
     mapping, and the mapper refines it either way. models: each photo's EXIF "Make Model"
     (`PhotoSet.camera_models`): one camera per (size, model), `colmap_images.camera_groups`.
-    Both MAPPERS run on the matched database (`choose` keeps one).
+    Both MAPPERS run on the matched database (`choose` keeps one). frontend: a learned front
+    end's conf (`frontends.CONFS`) run where SIFT's reconstruction leaves photos out; its
+    matches join SIFT's and the mappers run again (`learned_geometry`); None: SIFT alone.
 
     beside: other work (the background test, `api._reconstruction`) run once on a second
     thread at the lowest CPU priority from when the matches are verified, while the one-thread
@@ -303,7 +351,7 @@ def reconstruct(
     the latest when the reconstruction fails or ends. Its exception is raised here."""
     if beside is None:
         return _pycolmap_reconstruct(paths, sizes, boxes, orientations, seed, masks, focal,
-                                     models, lambda: None)
+                                     models, lambda: None, frontend)
     with ThreadPoolExecutor(1) as pool:
         job: list[Future] = []
 
@@ -313,7 +361,7 @@ def reconstruct(
 
         try:
             result = _pycolmap_reconstruct(paths, sizes, boxes, orientations, seed, masks,
-                                           focal, models, start)
+                                           focal, models, start, frontend)
         finally:
             start()
         job[0].result()
@@ -333,7 +381,8 @@ def _idle_priority(fn: Callable[[], object]) -> object:
 
 
 def _pycolmap_reconstruct(paths, sizes, boxes, orientations, seed, masks, focal, models,
-                          matched: Callable[[], None]) -> Reconstruction:
+                          matched: Callable[[], None], frontend: str | None = None
+                          ) -> Reconstruction:
     try:
         import pycolmap
     except ImportError:
@@ -343,14 +392,15 @@ def _pycolmap_reconstruct(paths, sizes, boxes, orientations, seed, masks, focal,
     pycolmap.logging.minloglevel = 3  # COLMAP logs every step: keep its lines off the terminal
     try:
         return _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed, masks,
-                            focal, models, matched)
+                            focal, models, matched, frontend)
     finally:
         pycolmap.logging.minloglevel = level
 
 
 def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
                  masks=None, focal: float | None = None, models=None,
-                 matched: Callable[[], None] = lambda: None) -> Reconstruction:
+                 matched: Callable[[], None] = lambda: None,
+                 frontend: str | None = None) -> Reconstruction:
     from relpose_cli.inference.focal_calibration import MIN_INLIERS, Calibration, calibrate
 
     pycolmap.set_random_seed(seed)  # RANSAC and the mappers draw from COLMAP's own generator
@@ -406,6 +456,13 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
             verified = sum(inliers >= MIN_INLIERS for _, _, inliers in edges)
             results = _map(pycolmap, db, apart, images, out, index, edges, staged.scales, seed)
             best, model = choose(results)
+            learned: dict = {}
+            if frontend is not None and len(best.rotations) < len(names):
+                learned = _learned(pycolmap, frontend, apart, tmp_path, images,
+                                   mask_dir if masked else None, names, groups, index,
+                                   sorted(best.rotations), staged.scales, seed, results)
+                best, model = choose(results)
+            best.learned = learned
             if model is not None and KEEP_MODEL:
                 try:
                     # the points keep the mapper's colours (COLMAP averages each point's

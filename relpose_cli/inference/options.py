@@ -10,6 +10,9 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from relpose_cli.errors import RelposeError
+from relpose_cli.inference.frontends import CONFS as FRONTENDS
+from relpose_cli.inference.frontends import DEFAULT as DEFAULT_FRONTEND
+from relpose_cli.inference.frontends import OFF as FRONTEND_OFF
 from relpose_cli.inference.methods import METHODS
 
 GEOMETRY_MODES = ("auto", "off", "only")
@@ -32,6 +35,9 @@ class SolveOptions:
     check: let the learned model drop weakly supported registered cameras it contradicts
     (`learned_check`; off by default: it was wrong more often than right on the battery, and a
     dropped camera is one fewer than COLMAP keeps).
+    frontend: the learned front end (a conf of `frontends.CONFS`, hloc-style names such as
+    "xfeat+lighterglue") whose matches join SIFT's where SIFT's reconstruction leaves photos
+    out, or "off" (SIFT alone).
     """
 
     method: str = "coordinate-ascent"
@@ -44,6 +50,7 @@ class SolveOptions:
     top_cells: int | None = None
     geometry: str = "auto"
     check: bool = False
+    frontend: str = DEFAULT_FRONTEND
 
     def validate(self) -> SolveOptions:
         """self, or a RelposeError naming the first bad setting (as the CLI option)."""
@@ -53,6 +60,9 @@ class SolveOptions:
         if self.geometry not in GEOMETRY_MODES:
             raise RelposeError(f"--geometry must be one of {', '.join(GEOMETRY_MODES)}, "
                                f"got {self.geometry!r}")
+        if self.frontend != FRONTEND_OFF and self.frontend not in FRONTENDS:
+            raise RelposeError(f"unknown --frontend {self.frontend!r}; choose one of "
+                               f"{', '.join([*FRONTENDS, FRONTEND_OFF])}")
         if self.iterations is not None and self.iterations < 1:
             raise RelposeError(f"--iterations must be at least 1, got {self.iterations}")
         if self.samples is not None and self.samples < 0:
@@ -75,6 +85,10 @@ class SolveOptions:
         top = self.top_cells if self.top_cells is not None else (
             0 if self.faithful else FAST_TOP_CELLS)
         return {"level": self.grid_level, "coarse_level": coarse, "top_cells": top}
+
+    def geometry_frontend(self) -> str | None:
+        """The front end `colmap_engine.reconstruct` gets: its conf name, or None (off)."""
+        return None if self.frontend == FRONTEND_OFF else self.frontend
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
