@@ -5,6 +5,7 @@ on captures shot the ways people shoot them.
     python bench/battery.py run SET ... --jsonl rows.jsonl [--ns 3,5,10,20] [--draws 4]
     python bench/battery.py report rows.jsonl ...
     python bench/battery.py again SET N DRAW [--runs 6]   # does the reference repeat there?
+    python bench/battery.py bands SET ... [--photos 16] [--per-band 10] [--sets-n 5,10]
 
 A SET is a folder (images/, cameras_gt.json, optional masks/), optionally `@PX` (a copy with
 the long side at PX pixels, made once under --cache), `:nomask` (the masks left out) and
@@ -22,6 +23,12 @@ registers are drawn). Per cell (set, N) the uniform frames and --draws random dr
 - `learned`: the learned model alone (`--geometry off`), and on the same pairwise table the
   learned check's verdict on the default's weakly supported cameras (right: it contradicts a
   camera > 30 degrees off, or passes one that is not).
+
+`bands` (issue 47) compares the front ends by band of the true relative angle on posed sets
+(`eval.frontend_bands.pair_bands`: SIFT and each --frontends conf, COLMAP's verification with
+the true intrinsics, Acc@15 / Acc@30, median inliers, seconds a photo and a pair) and, with
+--sets-n, the learned matches joined to SIFT's against a database of their own
+(`set_variants`).
 
 Rows are appended to --jsonl one per (set, N, draw, method) and skipped when already there, so
 a run can stop and go on. `report` prints the per-cell means with standard errors and checks the
@@ -408,6 +415,42 @@ def report(files: list[Path]) -> None:
               f"{int((g < -0.02).sum())} |")
 
 
+# ---------------------------------------------------------------- front ends by band
+
+
+def bands(args) -> None:
+    """The front ends' two-view rotations by band, and the ways to use learned matches."""
+    from relpose_cli.eval.frontend_bands import pair_bands, set_variants
+
+    frontends = [f for f in args.frontends.split(",") if f]
+    print(machine_load())
+    print("| set | front end | band (deg) | pairs | Acc@15 | Acc@30 | median inliers | "
+          "s / photo | s / pair |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for spec in args.sets:
+        folder = Path(spec)
+        t = time.perf_counter()
+        for row in pair_bands(folder, frontends, args.photos, args.per_band, args.seed):
+            print(f"| {row['set']} | {row['frontend']} | {row['band']} | {row['pairs']} | "
+                  f"{row['acc15']:.2f} | {row['acc30']:.2f} | {row['inliers']:.0f} | "
+                  f"{row['s_photo']:.2f} | {row['s_pair']:.2f} |", flush=True)
+        print(f"<!-- {folder.name}: {time.perf_counter() - t:.0f} s, {machine_load()} -->")
+    ns = [int(n) for n in args.sets_n.split(",") if n]
+    if not ns:
+        return
+    print("\n| set | N | variant | registered | mapper | Acc@15 | Acc@30 | Acc@30 registered | "
+          "s | learned s | learned pairs |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for spec in args.sets:
+        for n in ns:
+            for row in set_variants(Path(spec), n, frontends[0], args.seed):
+                print(f"| {row['set']} | {n} | {row['variant']} | {row['registered']} | "
+                      f"{row['mapper']} | {row['acc15']:.2f} | {row['acc30']:.2f} | "
+                      f"{row['acc30_registered']:.2f} | {row['seconds']:.1f} | "
+                      f"{row['learned_s']:.1f} | {row['learned_pairs']} |", flush=True)
+            print(f"<!-- {machine_load()} -->")
+
+
 # ---------------------------------------------------------------- renders
 
 
@@ -433,8 +476,17 @@ def main() -> None:
     a.add_argument("draw", help='"uniform" or "random K"')
     a.add_argument("--runs", type=int, default=6)
     a.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "relpose-battery")
+    b = sub.add_parser("bands", help="front ends by band of the true angle (issue 47)")
+    b.add_argument("sets", nargs="+", help="posed sets: images/ and cameras_gt.json")
+    b.add_argument("--frontends", default="xfeat+lighterglue")
+    b.add_argument("--photos", type=int, default=16, help="evenly spaced photos a set")
+    b.add_argument("--per-band", type=int, default=10)
+    b.add_argument("--sets-n", default="", help="N for the joined / separate comparison")
+    b.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    if args.cmd == "render":
+    if args.cmd == "bands":
+        bands(args)
+    elif args.cmd == "render":
         from captures import render_all
 
         render_all(args.out, args.views)

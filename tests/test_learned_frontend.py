@@ -196,3 +196,32 @@ def test_solve_options_name_the_front_end_like_hloc_confs():
     assert SolveOptions(frontend="off").validate().geometry_frontend() is None
     with pytest.raises(RelposeError, match="unknown --frontend 'sift'"):
         SolveOptions(frontend="sift").validate()
+
+
+def test_a_learned_reconstruction_must_keep_sifts_cameras():
+    from relpose_cli.inference.learned_geometry import agrees
+    from relpose_cli.synthetic.viewpoints import look_at_np
+
+    up = np.array([0.0, 0.0, 1.0])
+    R = {k: look_at_np(np.array([math.cos(a), math.sin(a), 0.3]), up)
+         for k, a in enumerate((0.0, 0.2, 0.4, 1.4))}
+    sift = {k: R[k] for k in range(3)}
+    assert agrees(R, sift)
+    assert not agrees({k: R[k] for k in (0, 1, 3)}, sift)  # drops a camera SIFT registered
+    off = dict(R)
+    off[2] = look_at_np(np.array([math.cos(0.6), math.sin(0.6), 0.3]), up)  # 11° off
+    assert not agrees(off, sift)
+
+
+def test_the_front_end_does_not_run_where_sift_registers_fewer_than_two(monkeypatch, tmp_path):
+    from relpose_cli.inference import learned_geometry
+    from relpose_cli.inference.colmap_engine import reconstruct
+
+    def fail(*args, **kwargs):
+        raise AssertionError("the learned front end ran")
+
+    monkeypatch.setattr(learned_geometry, "remap", fail)
+    names, _, _ = render_walk(tmp_path, 2, SIZE, SIZE, FOCAL, DIST, 0, lambda k: 20,
+                              faces_scene, PAIR)
+    rec = reconstruct([tmp_path / n for n in names], [(SIZE, SIZE)] * 2, frontend=CONF)
+    assert len(rec.rotations) < 2 and not rec.learned

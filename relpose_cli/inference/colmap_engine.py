@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import os
 import tempfile
-import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -240,39 +239,6 @@ def _general_edges(pycolmap, database: Path, index: dict[str, int]) -> list[tupl
     return edges
 
 
-def _learned(pycolmap, frontend: str, apart: Path, tmp: Path, images: Path, masks: Path | None,
-             names: Sequence[str], groups: Sequence[int], index: dict[str, int],
-             registered: Sequence[int], scales, seed: int, results: dict) -> dict:
-    """The learned front end's matches joined to SIFT's (`learned_geometry`), then the
-    LEARNED_MAPPERS, their results added to `results` as "<mapper>+<frontend>"; returns its timings
-    (empty, after one warning, where it could not run)."""
-    from relpose_cli.inference.colmap_images import copy_matched, share_cameras
-    from relpose_cli.inference.learned_geometry import learned_database
-
-    start = time.perf_counter()
-    apart2 = tmp / "learned.db"
-    stats = learned_database(pycolmap, frontend, apart, apart2, images, masks, names,
-                             registered, seed)
-    if stats is None:
-        return {}
-    db2 = apart2
-    if len(set(groups)) < len(groups):
-        db2 = tmp / "learned-shared.db"
-        share_cameras(pycolmap, apart2, db2, groups)
-        copy_matched(pycolmap, apart2, db2)
-    mapped = time.perf_counter()
-    edges = _general_edges(pycolmap, db2, index)
-    more = _map(pycolmap, db2, apart2, images, tmp / "sparse-learned", index, edges, scales,
-                seed, LEARNED_MAPPERS)
-    for label, (rec, _) in more.items():
-        rec.mapper = f"{label}+{frontend}"  # cams.json's colmap_mapper says which matches
-        results[rec.mapper] = more[label]
-    stats.update(map_s=time.perf_counter() - mapped, total_s=time.perf_counter() - start,
-                 counts={label: len(r.rotations) for label, (r, _) in more.items()})
-    logger.info("learned front end %s: %s", frontend, stats)
-    return stats
-
-
 def _box_mask(box, w: int, h: int) -> np.ndarray:
     mask = np.zeros((h, w), bool)
     x1, y1, x2, y2 = (int(round(float(v))) for v in box)
@@ -342,8 +308,9 @@ def reconstruct(
     mapping, and the mapper refines it either way. models: each photo's EXIF "Make Model"
     (`PhotoSet.camera_models`): one camera per (size, model), `colmap_images.camera_groups`.
     Both MAPPERS run on the matched database (`choose` keeps one). frontend: a learned front
-    end's conf (`frontends.CONFS`) run where SIFT's reconstruction leaves photos out; its
-    matches join SIFT's and the mappers run again (`learned_geometry`); None: SIFT alone.
+    end's conf (`frontends.CONFS`) run where SIFT's reconstruction registers at least
+    MIN_REGISTERED photos but not all; its matches join SIFT's and the incremental mapper runs
+    again (`learned_geometry.remap`); None: SIFT alone.
 
     beside: other work (the background test, `api._reconstruction`) run once on a second
     thread at the lowest CPU priority from when the matches are verified, while the one-thread
@@ -457,10 +424,12 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
             results = _map(pycolmap, db, apart, images, out, index, edges, staged.scales, seed)
             best, model = choose(results)
             learned: dict = {}
-            if frontend is not None and len(best.rotations) < len(names):
-                learned = _learned(pycolmap, frontend, apart, tmp_path, images,
-                                   mask_dir if masked else None, names, groups, index,
-                                   sorted(best.rotations), staged.scales, seed, results)
+            if frontend is not None and MIN_REGISTERED <= len(best.rotations) < len(names):
+                from relpose_cli.inference.learned_geometry import remap
+
+                learned = remap(pycolmap, frontend, apart, tmp_path, images,
+                                mask_dir if masked else None, names, groups, index, best,
+                                staged.scales, seed, results)
                 best, model = choose(results)
             best.learned = learned
             if model is not None and KEEP_MODEL:

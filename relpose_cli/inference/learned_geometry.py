@@ -13,6 +13,7 @@ a photo the matcher fails on) is one warning line and None: SIFT's result stands
 
 from __future__ import annotations
 
+import math
 import shutil
 import time
 from collections.abc import Sequence
@@ -25,8 +26,14 @@ from relpose_cli.inference.frontends import CONFS
 from relpose_cli.log import logger
 
 # Learned matches join SIFT's in one database (True), rather than a database of their own with
-# every pair matched: see `bench/frontend_bands.py --sets` and docs in the README.
+# every pair matched (`bench/battery.py bands --sets-n`, `eval.frontend_bands.set_variants`).
 JOIN = True
+# A reconstruction on the learned matches is kept only where it registers every photo SIFT's
+# did, their relative rotations within AGREE_DEG of SIFT's (the floor: SIFT's cameras stand),
+# and more photos. Where SIFT registers fewer than two photos the front end does not run: on
+# the robot sample (8 renders on noise backgrounds, SIFT none) its matches registered all 8
+# with the incremental mapper, 40-162° wrong, where the learned model alone is right on 0.57.
+AGREE_DEG = 5.0
 
 
 def pairs_to_match(n: int, registered: Sequence[int], join: bool = True) -> list[tuple[int, int]]:
@@ -72,14 +79,18 @@ def _affine(xy: np.ndarray) -> np.ndarray:
 
 def learned_database(pycolmap, conf_name: str, source: Path, target: Path, images: Path,
                      masks: Path | None, names: Sequence[str], registered: Sequence[int],
-                     seed: int, join: bool | None = None) -> dict | None:
+                     seed: int, join: bool | None = None,
+                     pairs: Sequence[tuple[int, int]] | None = None) -> dict | None:
     """Write `target`: `source` (SIFT's database, a camera per image) with the front end's
     keypoints and verified matches (see the module); returns timings and counts, or None after
-    one warning when the front end cannot run (`target` is then removed). join: None = JOIN."""
+    one warning when the front end cannot run (`target` is then removed). join: None = JOIN;
+    pairs: the photo pairs to match instead of `pairs_to_match`'s (a bench's sample)."""
     join = JOIN if join is None else join
+    if pairs is None:
+        pairs = pairs_to_match(len(names), registered, join)
     try:
         return _learned_database(pycolmap, conf_name, source, target, images, masks, names,
-                                 registered, seed, join)
+                                 pairs, seed, join)
     except Exception as e:  # noqa: BLE001 - the front end may fail any way; SIFT's result stands
         logger.warning("the learned front end %s failed (%s: %s); keeping SIFT's reconstruction",
                        conf_name, type(e).__name__, e)
@@ -87,7 +98,7 @@ def learned_database(pycolmap, conf_name: str, source: Path, target: Path, image
         return None
 
 
-def _learned_database(pycolmap, conf_name, source, target, images, masks, names, registered,
+def _learned_database(pycolmap, conf_name, source, target, images, masks, names, pairs,
                       seed, join) -> dict:
     from relpose_cli.inference import frontends
     from relpose_cli.inference.frontends.xfeat import grid_size
@@ -104,7 +115,6 @@ def _learned_database(pycolmap, conf_name, source, target, images, masks, names,
         feats.append(f)
         kept.append(set(_keypoints_in_mask(f.keypoints, keep).tolist()))
     extracted = time.perf_counter()
-    pairs = pairs_to_match(len(names), registered, join)
     matches = {}
     for a, b in pairs:
         m = frontend.match(feats[a], feats[b])
@@ -121,7 +131,7 @@ def _learned_database(pycolmap, conf_name, source, target, images, masks, names,
     done = time.perf_counter()
     return {"frontend": conf_name, "pairs": len(pairs), "load_s": loaded - start,
             "extract_s": extracted - loaded, "match_s": matched - extracted,
-            "verify_s": done - matched,
+            "verify_s": done - matched, "photos": len(names),
             "matches": int(sum(len(m) for m in matches.values()))}
 
 
@@ -188,3 +198,56 @@ def two_view_rotations(pycolmap, database: Path) -> dict[tuple[str, str], tuple]
     finally:
         db.close()
     return out
+
+
+def agrees(learned: dict[int, np.ndarray], sift: dict[int, np.ndarray],
+           limit: float = AGREE_DEG) -> bool:
+    """Whether `learned` (index -> R_cam_from_world) registers every image of `sift` with
+    relative rotations within `limit` degrees of SIFT's."""
+    if any(k not in learned for k in sift):
+        return False
+    keys = sorted(sift)
+    for i, a in enumerate(keys):
+        for b in keys[i + 1:]:
+            M = (learned[b] @ learned[a].T).T @ (sift[b] @ sift[a].T)
+            if math.degrees(math.acos(float(np.clip((np.trace(M) - 1) / 2, -1, 1)))) > limit:
+                return False
+    return True
+
+
+def remap(pycolmap, frontend: str, apart: Path, tmp: Path, images: Path, masks: Path | None,
+          names: Sequence[str], groups: Sequence[int], index: dict[str, int], sift,
+          scales, seed: int, results: dict) -> dict:
+    """The front end's matches joined to SIFT's (`learned_database`), then
+    `colmap_engine.LEARNED_MAPPERS` on them; the results that `agrees` with SIFT's chosen one
+    (`sift`, a `Reconstruction`) are added to `results` as "<mapper>+<frontend>". Returns the
+    step's counts and seconds (empty, after one warning, where the front end could not run)."""
+    from relpose_cli.inference.colmap_engine import LEARNED_MAPPERS, _general_edges, _map
+    from relpose_cli.inference.colmap_images import copy_matched, share_cameras
+
+    start = time.perf_counter()
+    apart2 = tmp / "learned.db"
+    stats = learned_database(pycolmap, frontend, apart, apart2, images, masks, names,
+                             sorted(sift.rotations), seed)
+    if stats is None:
+        return {}
+    db2 = apart2
+    if len(set(groups)) < len(groups):
+        db2 = tmp / "learned-shared.db"
+        share_cameras(pycolmap, apart2, db2, groups)
+        copy_matched(pycolmap, apart2, db2)
+    mapped = time.perf_counter()
+    edges = _general_edges(pycolmap, db2, index)
+    more = _map(pycolmap, db2, apart2, images, tmp / "sparse-learned", index, edges, scales,
+                seed, LEARNED_MAPPERS)
+    stats["counts"], stats["rejected"] = {}, []
+    for label, (rec, model) in more.items():
+        rec.mapper = f"{label}+{frontend}"  # cams.json's colmap_mapper says which matches
+        stats["counts"][label] = len(rec.rotations)
+        if agrees(rec.rotations, sift.rotations):
+            results[rec.mapper] = (rec, model)
+        else:
+            stats["rejected"].append(label)
+    stats.update(map_s=time.perf_counter() - mapped, total_s=time.perf_counter() - start)
+    logger.info("learned front end %s: %s", frontend, stats)
+    return stats

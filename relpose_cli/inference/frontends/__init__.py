@@ -33,6 +33,7 @@ class FrontendConf:
 # (issue #47): 2,048 keeps matching the pairs of an unregistered photo near SIFT's time.
 CONFS: dict[str, FrontendConf] = {
     "xfeat+lighterglue": FrontendConf("xfeat", max_keypoints=2048),
+    "xfeat+lighterglue-1024": FrontendConf("xfeat", max_keypoints=1024),  # for the bench
 }
 DEFAULT = "xfeat+lighterglue"
 

@@ -24,6 +24,10 @@ import torch
 from relpose_cli.inference.frontends import Features, FrontendConf
 
 WEIGHTS = ("xfeat.pt", "xfeat-lighterglue.pt")
+# torch threads while the front end runs: one. On the shared 2-core machine at load 4.6 a
+# LighterGlue pair (2 x 2,048 points) took 1.2-1.3 s on one thread and 2.7-5.1 s on two, an
+# XFeat photo 0.84 s against 1.89 s (their threads wait on each other when cores are busy).
+THREADS = 1
 STRIDE = 32  # XFeat resizes its input to multiples of 32 px: the photo is read at such a size
 
 
@@ -39,6 +43,17 @@ def grid_size(w: int, h: int, resize_max: int) -> tuple[int, int]:
     s = min(1.0, resize_max / max(w, h))
     return (max(STRIDE, round(w * s / STRIDE) * STRIDE),
             max(STRIDE, round(h * s / STRIDE) * STRIDE))
+
+
+@contextlib.contextmanager
+def _threads(n: int):
+    """torch's intra-op threads at n inside, as they were after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class XFeatLighterGlue:
@@ -71,7 +86,7 @@ class XFeatLighterGlue:
         if h % STRIDE or w % STRIDE:
             raise ValueError(f"XFeat reads {STRIDE}-px multiples, got {w}x{h}")
         x = torch.tensor(image, dtype=torch.float32)[None, None] / 255.0
-        with torch.inference_mode():
+        with torch.inference_mode(), _threads(THREADS):
             out = self.xfeat.detectAndCompute(x, top_k=self.conf.max_keypoints)[0]
         # XFeat's keypoints are pixel indices (a pixel's centre at its index): COLMAP's +0.5
         xy = out["keypoints"].double().numpy() + 0.5
@@ -86,7 +101,7 @@ class XFeatLighterGlue:
                 "descriptors0": da["descriptors"][None], "descriptors1": db["descriptors"][None],
                 "image_size0": torch.tensor([a.size], dtype=torch.float32),
                 "image_size1": torch.tensor([b.size], dtype=torch.float32)}
-        with torch.inference_mode():
+        with torch.inference_mode(), _threads(THREADS):
             out = self.glue(data, min_conf=self.conf.min_conf)
         return out["matches"][0].cpu().numpy().astype(np.int64).reshape(-1, 2)
 
