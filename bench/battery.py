@@ -590,7 +590,7 @@ def bands(args) -> None:
     print("| set | front end | band (deg) | pairs | Acc@15 | Acc@30 | median inliers | "
           "s / photo | s / pair |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for spec in args.sets:
+    for spec in args.sets if args.per_band > 0 else []:  # --per-band 0: the sets' table only
         folder = Path(spec)
         t = time.perf_counter()
         for row in pair_bands(folder, frontends, args.photos, args.per_band, args.seed):

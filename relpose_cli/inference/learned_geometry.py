@@ -26,7 +26,12 @@ from relpose_cli.inference.frontends import CONFS
 from relpose_cli.log import logger
 
 # Learned matches join SIFT's in one database (True), rather than a database of their own with
-# every pair matched (`bench/battery.py bands --sets-n`, `eval.frontend_bands.set_variants`).
+# every pair matched (a second reconstruction). On four 4-view renders (tests/scenes.py
+# `faces_scene`, three views 10° apart that SIFT registers, a fourth 60° on) joined matches
+# registered the fourth view twice, both right (max pair error 2.8° and 1.6°), and left it out
+# twice; a second reconstruction registered it four times, twice wrong (18.9°, 91.1°), and
+# matched twice the pairs (1.8-3.1 s against 2.6-5.2 s). `bench/battery.py bands --sets-n`
+# measures both on posed sets.
 JOIN = True
 # A reconstruction on the learned matches is kept only where it registers every photo SIFT's
 # did, their relative rotations within AGREE_DEG of SIFT's (the floor: SIFT's cameras stand),
