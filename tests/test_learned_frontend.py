@@ -225,3 +225,12 @@ def test_the_front_end_does_not_run_where_sift_registers_fewer_than_two(monkeypa
                               faces_scene, PAIR)
     rec = reconstruct([tmp_path / n for n in names], [(SIZE, SIZE)] * 2, frontend=CONF)
     assert len(rec.rotations) < 2 and not rec.learned
+
+
+def test_the_shortlist_keeps_each_unregistered_photos_best_partners():
+    from relpose_cli.inference.learned_geometry import shortlist
+
+    pairs = pairs_to_match(6, [0, 1, 2, 3])  # photos 4 and 5 unregistered: 9 pairs
+    score = {p: float(sum(p)) for p in pairs}  # higher indices share more
+    kept = shortlist(pairs, lambda a, b: score[a, b], {4, 5}, keep=2)
+    assert kept == [(3, 4), (3, 5), (4, 5)]  # 4: (4, 5), (3, 4); 5: (4, 5), (3, 5)

@@ -39,14 +39,33 @@ JOIN = True
 # the robot sample (8 renders on noise backgrounds, SIFT none) its matches registered all 8
 # with the incremental mapper, 40-162° wrong, where the learned model alone is right on 0.57.
 AGREE_DEG = 5.0
+# LighterGlue runs on each photo's SHORTLIST best partners among the pairs to match, ranked by
+# the front end's cheap `similarity`: a pair costs it 0.7 s at 2,048 points (bench/battery.py
+# bands), so matching all 39 pairs of an unregistered photo at N = 10 took 7x SIFT's pipeline.
+SHORTLIST = 4
 
 
 def pairs_to_match(n: int, registered: Sequence[int], join: bool = True) -> list[tuple[int, int]]:
-    """Photo pairs the matcher runs on: those with a photo SIFT left unregistered (join), or
+    """Photo pairs the matcher may run on: those with a photo SIFT left unregistered (join), or
     every pair (a database of the learned matches alone)."""
     done = set(registered)
     return [(a, b) for a in range(n) for b in range(a + 1, n)
             if not join or a not in done or b not in done]
+
+
+def shortlist(pairs: Sequence[tuple[int, int]], score, choosers: set[int] | None = None,
+              keep: int = SHORTLIST) -> list[tuple[int, int]]:
+    """The pairs that a photo of `choosers` (None: every photo) keeps among its `keep` best
+    partners by score(a, b), in the given order."""
+    partners: dict[int, list[tuple[float, tuple[int, int]]]] = {}
+    for pair in pairs:
+        s = score(*pair)
+        for k in pair:
+            if choosers is None or k in choosers:
+                partners.setdefault(k, []).append((s, pair))
+    kept = {p for ranked in partners.values()
+            for _, p in sorted(ranked, key=lambda x: -x[0])[:keep]}
+    return [p for p in pairs if p in kept]
 
 
 def _read(images: Path, name: str, masks: Path | None, resize_max: int, grid):
@@ -89,13 +108,16 @@ def learned_database(pycolmap, conf_name: str, source: Path, target: Path, image
     """Write `target`: `source` (SIFT's database, a camera per image) with the front end's
     keypoints and verified matches (see the module); returns timings and counts, or None after
     one warning when the front end cannot run (`target` is then removed). join: None = JOIN;
-    pairs: the photo pairs to match instead of `pairs_to_match`'s (a bench's sample)."""
+    pairs: the photo pairs to match instead of `pairs_to_match`'s `shortlist` (a bench's
+    sample, matched in full)."""
     join = JOIN if join is None else join
+    choosers = None  # the photos whose best partners LighterGlue matches (`shortlist`)
     if pairs is None:
         pairs = pairs_to_match(len(names), registered, join)
+        choosers = set(range(len(names))) - set(registered) if join else set(range(len(names)))
     try:
         return _learned_database(pycolmap, conf_name, source, target, images, masks, names,
-                                 pairs, seed, join)
+                                 pairs, seed, join, choosers)
     except Exception as e:  # noqa: BLE001 - the front end may fail any way; SIFT's result stands
         logger.warning("the learned front end %s failed (%s: %s); keeping SIFT's reconstruction",
                        conf_name, type(e).__name__, e)
@@ -104,7 +126,7 @@ def learned_database(pycolmap, conf_name: str, source: Path, target: Path, image
 
 
 def _learned_database(pycolmap, conf_name, source, target, images, masks, names, pairs,
-                      seed, join) -> dict:
+                      seed, join, choosers) -> dict:
     from relpose_cli.inference import frontends
     from relpose_cli.inference.frontends.xfeat import grid_size
 
@@ -120,6 +142,8 @@ def _learned_database(pycolmap, conf_name, source, target, images, masks, names,
         feats.append(f)
         kept.append(set(_keypoints_in_mask(f.keypoints, keep).tolist()))
     extracted = time.perf_counter()
+    if choosers is not None:
+        pairs = shortlist(pairs, lambda a, b: frontend.similarity(feats[a], feats[b]), choosers)
     matches = {}
     for a, b in pairs:
         m = frontend.match(feats[a], feats[b])

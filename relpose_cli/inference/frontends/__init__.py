@@ -58,6 +58,9 @@ class Frontend(Protocol):
     def match(self, a: Features, b: Features):
         """(M, 2) int64 indices into a's and b's keypoints of the pair's matches."""
 
+    def similarity(self, a: Features, b: Features) -> float:
+        """A cheap score of how much two photos share (for the pairs' shortlist)."""
+
 
 def load(name: str) -> Frontend:
     """The front end of conf `name`, its weights read from the installed package. Raises

@@ -106,5 +106,17 @@ class XFeatLighterGlue:
         return out["matches"][0].cpu().numpy().astype(np.int64).reshape(-1, 2)
 
 
+    def similarity(self, a: Features, b: Features) -> float:
+        """Mutual nearest neighbours of the two photos' descriptors (XFeat's own matcher,
+        milliseconds against LighterGlue's fraction of a second)."""
+        da, db = a.data["descriptors"], b.data["descriptors"]
+        if len(da) == 0 or len(db) == 0:
+            return 0.0
+        with torch.inference_mode(), _threads(THREADS):
+            sim = da @ db.T
+            ab, ba = sim.argmax(1), sim.argmax(0)
+            return float((ba[ab] == torch.arange(len(da))).sum())
+
+
 def load(conf: FrontendConf) -> XFeatLighterGlue:
     return XFeatLighterGlue(conf)
