@@ -117,7 +117,7 @@ def test_the_learned_front_end_adds_the_view_sift_leaves_out(far_view, fewer_poi
             assert _angle(rel.T @ (truth[b] @ truth[a].T)) < 5
 
 
-def test_weights_load_with_the_network_unreachable(monkeypatch):
+def test_weights_load_with_the_network_unreachable(monkeypatch, capfd):
     def refuse(*args, **kwargs):
         raise OSError("the network is unreachable in this test")
 
@@ -131,6 +131,7 @@ def test_weights_load_with_the_network_unreachable(monkeypatch):
     assert a.keypoints.ndim == 2 and a.keypoints.shape[1] == 2 and a.size == (128, 96)
     matches = frontend.match(a, a)
     assert matches.ndim == 2 and matches.shape[1] == 2
+    assert capfd.readouterr().out == ""  # XFeat's "loading weights from ..." kept off stdout
 
 
 def test_loading_leaves_kornia_lightglue_defaults_alone():

@@ -1,14 +1,16 @@
 """Learned matches where SIFT stops: a front end's keypoints and matches in COLMAP's database.
 
-`colmap_engine` calls `learned_database` once SIFT's reconstruction leaves photos out. Every
-photo is read once, as COLMAP read it (the staged copy: displayed orientation, the size cap),
-at most `FrontendConf.resize_max` px, its keypoints kept inside the photo's COLMAP mask. The
-pairs with an unregistered photo are matched (`pairs_to_match`); their keypoints are appended
-to SIFT's in a copy of SIFT's database and their matches to SIFT's matches of that pair
-(JOIN; else a database of the learned features alone, every pair matched). COLMAP's own
-verification (`pycolmap.verify_matches` on a pairs file) then gives their two-view geometries,
-and the mappers run on it as on SIFT's. Any failure (the wheel missing, a broken weight file,
-a photo the matcher fails on) is one warning line and None: SIFT's result stands.
+`colmap_engine` calls `remap` where SIFT's reconstruction registers at least two photos but
+not all. Every photo is read once, as COLMAP read it (the staged copy: displayed orientation,
+the size cap), at the front end's `input_size` (at most `FrontendConf.resize_max` px), its
+keypoints kept inside the photo's COLMAP mask (`colmap_engine._write_masks`), with COLMAP's
+0.5-px pixel-centre offset. Each unregistered photo's SHORTLIST best partners (`shortlist`
+of `pairs_to_match`) are matched; their keypoints are appended to SIFT's in a copy of SIFT's
+database and their matches to SIFT's of that pair (JOIN; else a database of the learned
+features alone). COLMAP's own verification (`pycolmap.verify_matches` on a pairs file) gives
+their two-view geometries, the incremental mapper runs on them, and its result is kept where
+it `agrees` with SIFT's cameras and registers more. Any failure (the wheel missing, a broken
+weight file, a photo the matcher fails on) is one warning line: SIFT's result stands.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from relpose_cli.inference.frontends import CONFS
 from relpose_cli.log import logger
 
 # Learned matches join SIFT's in one database (True), rather than a database of their own with
@@ -68,12 +69,13 @@ def shortlist(pairs: Sequence[tuple[int, int]], score, choosers: set[int] | None
     return [p for p in pairs if p in kept]
 
 
-def _read(images: Path, name: str, masks: Path | None, resize_max: int, grid):
-    """(grey uint8 at XFeat's grid size, (sx, sy) staged px per grid px, mask at staged size)."""
+def _read(images: Path, name: str, masks: Path | None, size):
+    """(grey uint8 at the front end's input size `size(w, h)`, (sx, sy) staged px per input
+    px, the COLMAP mask at the staged size or None)."""
     with Image.open(images / name) as im:
         grey = im.convert("L")
     w, h = grey.size
-    gw, gh = grid(w, h, resize_max)
+    gw, gh = size(w, h)
     small = np.asarray(grey.resize((gw, gh), Image.Resampling.BILINEAR) if (gw, gh) != (w, h)
                        else grey)
     keep = None
@@ -128,15 +130,13 @@ def learned_database(pycolmap, conf_name: str, source: Path, target: Path, image
 def _learned_database(pycolmap, conf_name, source, target, images, masks, names, pairs,
                       seed, join, choosers) -> dict:
     from relpose_cli.inference import frontends
-    from relpose_cli.inference.frontends.xfeat import grid_size
 
-    conf = CONFS[conf_name]
     start = time.perf_counter()
     frontend = frontends.load(conf_name)
     loaded = time.perf_counter()
     feats, kept = [], []
     for name in names:
-        small, (sx, sy), keep = _read(images, name, masks, conf.resize_max, grid_size)
+        small, (sx, sy), keep = _read(images, name, masks, frontend.input_size)
         f = frontend.features(small)
         f.keypoints = f.keypoints * (sx, sy)  # COLMAP pixels of the staged image
         feats.append(f)

@@ -52,8 +52,11 @@ class Features:
 class Frontend(Protocol):
     """What a front end module's `load` returns."""
 
+    def input_size(self, w: int, h: int) -> tuple[int, int]:
+        """The (w, h) a (w, h) photo is read at (its long side at most resize_max)."""
+
     def features(self, image) -> Features:
-        """Features of one photo: image (H, W) uint8 grey, already at most resize_max px."""
+        """Features of one photo: image (H, W) uint8 grey, at `input_size`."""
 
     def match(self, a: Features, b: Features):
         """(M, 2) int64 indices into a's and b's keypoints of the pair's matches."""

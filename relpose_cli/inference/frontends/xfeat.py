@@ -79,6 +79,10 @@ class XFeatLighterGlue:
             LighterGlue.default_conf_xfeat.update(own_conf)
         self.conf = conf
 
+    def input_size(self, w: int, h: int) -> tuple[int, int]:
+        """`grid_size` at this conf's resize_max."""
+        return grid_size(w, h, self.conf.resize_max)
+
     def features(self, image: np.ndarray) -> Features:
         """XFeat's keypoints (COLMAP pixels of `image`) and descriptors of an (H, W) uint8
         grey image whose sides are multiples of STRIDE (`grid_size`)."""
