@@ -55,6 +55,16 @@ def _imported(path: Path, name: str, modules: dict[str, Path]) -> set[str]:
     return found
 
 
+def _named(name: str) -> set[str]:
+    """Modules a package imports by name from a registry: the learned front ends that
+    `frontends.load` imports for the confs of `frontends.CONFS`."""
+    if name != "relpose_cli.inference.frontends":
+        return set()
+    from relpose_cli.inference.frontends import CONFS
+
+    return {f"{name}.{conf.module}" for conf in CONFS.values()}
+
+
 def test_every_package_module_is_reached_from_an_entry_point():
     modules = _modules()
     todo = [m for m in ENTRY_POINTS if m in modules]
@@ -62,7 +72,7 @@ def test_every_package_module_is_reached_from_an_entry_point():
     seen = set(todo)
     while todo:
         name = todo.pop()
-        for dep in _imported(modules[name], name, modules) - seen:
+        for dep in (_imported(modules[name], name, modules) | _named(name)) - seen:
             seen.add(dep)
             todo.append(dep)
     unreached = sorted(set(modules) - seen)
