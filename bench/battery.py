@@ -5,6 +5,7 @@ on captures shot the ways people shoot them.
     python bench/battery.py run SET ... --jsonl rows.jsonl [--ns 3,5,10,20] [--draws 4]
     python bench/battery.py report rows.jsonl ...
     python bench/battery.py again SET N DRAW [--runs 6]   # does the reference repeat there?
+    python bench/battery.py bands SET ... [--photos 16] [--per-band 10] [--sets-n 5,10]
 
 A SET is a folder (images/, cameras_gt.json, optional masks/), optionally `@PX` (a copy with
 the long side at PX pixels, made once under --cache), `:nomask` (the masks left out) and
@@ -23,6 +24,17 @@ registers are drawn). Per cell (set, N) the uniform frames and --draws random dr
   learned check's verdict on the default's weakly supported cameras (right: it contradicts a
   camera > 30 degrees off, or passes one that is not).
 
+`bands` (issue 47) compares the front ends by band of the true relative angle on posed sets
+(`pair_bands`): photo pairs drawn in each band (BANDS) among --photos evenly spaced photos;
+SIFT (COLMAP's, at most 1000 px, the pairs from a pairs file) and each --frontends conf
+(`learned_geometry.learned_database` on the same photos and pairs, without SIFT's matches),
+each verified by COLMAP with the true intrinsics and `compute_relative_pose`; a pair with
+fewer than MIN_INLIERS inliers or no rotation counts as wrong; Acc@15 / Acc@30, median
+inliers, seconds a photo (extraction) and a pair (matching and verification). With --sets-n,
+`set_variants`: N evenly spaced photos reconstructed (`colmap_engine.reconstruct`) by SIFT
+alone, with the learned matches joined to SIFT's (the default, `learned_geometry.JOIN`), and
+with a database of the learned matches alone on every pair.
+
 Rows are appended to --jsonl one per (set, N, draw, method) and skipped when already there, so
 a run can stop and go on. `report` prints the per-cell means with standard errors and checks the
 acceptance rules of the hybrid v3 issue draw by draw.
@@ -37,6 +49,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -408,6 +421,199 @@ def report(files: list[Path]) -> None:
               f"{int((g < -0.02).sum())} |")
 
 
+# ---------------------------------------------------------------- front ends by band
+
+
+BANDS = ((0.0, 45.0), (45.0, 90.0), (90.0, 180.01))
+MIN_INLIERS = 15  # the issue's rule: a pair with fewer inliers counts as wrong
+
+
+def angle(M: np.ndarray) -> float:
+    """The rotation angle of M in degrees."""
+    return math.degrees(math.acos(float(np.clip((np.trace(M) - 1) / 2, -1, 1))))
+
+
+def draw_pairs(R: Sequence[np.ndarray], per_band: int, seed: int
+               ) -> list[tuple[int, int, int]]:
+    """(band, a, b) pairs, at most per_band a band, drawn at random among all pairs."""
+    rng = np.random.default_rng(seed)
+    out = []
+    pairs = [(a, b) for a in range(len(R)) for b in range(a + 1, len(R))]
+    for band, (lo, hi) in enumerate(BANDS):
+        inside = [(a, b) for a, b in pairs if lo <= angle(R[b] @ R[a].T) < hi]
+        for k in rng.permutation(len(inside))[:per_band]:
+            out.append((band, *inside[k]))
+    return out
+
+
+def _sift(pycolmap, database: Path, images: Path, names, pairs_file: Path) -> dict:
+    """COLMAP's SIFT on `names` and the pairs of `pairs_file`, verified with poses -> seconds."""
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = 1000
+    t0 = time.perf_counter()
+    reader = pycolmap.ImageReaderOptions()
+    pycolmap.extract_features(database, images, image_names=list(names),
+                              camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    t1 = time.perf_counter()
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = pairs_file
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.compute_relative_pose = True
+    verification.ransac.random_seed = 0
+    pycolmap.match_image_pairs(database, pairing_options=pairing,
+                               verification_options=verification, device=pycolmap.Device.cpu)
+    return {"extract_s": t1 - t0, "match_s": time.perf_counter() - t1}
+
+
+def pair_bands(folder: Path, frontends: Sequence[str], photos: int, per_band: int,
+               seed: int = 0) -> list[dict]:
+    """One row per (front end, band): pairs, Acc@15, Acc@30, median inliers, s/photo, s/pair."""
+    import pycolmap
+
+    from relpose_cli.inference.colmap_images import stage_images, write_images
+    from relpose_cli.inference.learned_geometry import learned_database, two_view_rotations
+
+    ps = load_photo_set(folder, box="whole")
+    keep = [int(k) for k in np.linspace(0, len(ps), photos, endpoint=False)]
+    keep = [k for k in keep if ps.names[k] in (ps.gt or {})]
+    R = [ps.gt[ps.names[k]].R for k in keep]
+    drawn = draw_pairs(R, per_band, seed)
+    used = sorted({k for _, a, b in drawn for k in (a, b)})
+    rows = []
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 3
+    try:
+        with tempfile.TemporaryDirectory(prefix="relpose-bands-") as tmp:
+            tmp_path = Path(tmp)
+            images = tmp_path / "images"
+            images.mkdir()
+            paths = [ps.paths[keep[k]] for k in used]
+            sizes = [ps.sizes[keep[k]] for k in used]
+            staged = stage_images(images, paths, sizes, [ps.orientations[keep[k]] for k in used],
+                                  list(range(len(used))), 1000)
+            cameras = []
+            for k, (w, h), (sx, sy) in zip(used, staged.sizes, staged.scales, strict=True):
+                K = ps.gt[ps.names[keep[k]]].K
+                cam = pycolmap.Camera.create_from_model_name(
+                    pycolmap.INVALID_CAMERA_ID, "PINHOLE", 1.0, w, h)
+                cam.params = [K[0, 0] / sx, K[1, 1] / sy, K[0, 2] / sx, K[1, 2] / sy]
+                cam.has_prior_focal_length = True
+                cameras.append(cam)
+            base = tmp_path / "cameras.db"
+            write_images(pycolmap, base, staged.names, cameras, range(len(used)))
+            local = {k: i for i, k in enumerate(used)}
+            pairs = [(local[a], local[b]) for _, a, b in drawn]
+            pairs_file = tmp_path / "pairs.txt"
+            pairs_file.write_text("".join(f"{staged.names[a]} {staged.names[b]}\n"
+                                          for a, b in pairs))
+            for fe in ["sift", *frontends]:
+                db = tmp_path / f"{fe}.db"
+                if fe == "sift":
+                    db.write_bytes(base.read_bytes())
+                    stats = _sift(pycolmap, db, images, staged.names, pairs_file)
+                else:
+                    stats = learned_database(pycolmap, fe, base, db, images, None,
+                                             staged.names, [], 0, join=False, pairs=pairs)
+                    if stats is None:
+                        continue
+                    stats["match_s"] = stats["match_s"] + stats["verify_s"]
+                found = two_view_rotations(pycolmap, db)
+                rows += _band_rows(fe, folder.name, drawn, pairs, staged.names, R, found,
+                                   stats["extract_s"] / len(used), stats["match_s"] / len(pairs))
+    finally:
+        pycolmap.logging.minloglevel = level
+    return rows
+
+
+def _band_rows(fe, set_name, drawn, pairs, names, R, found, per_photo, per_pair) -> list[dict]:
+    rows = []
+    for band, (lo, hi) in enumerate(BANDS):
+        errors, inliers = [], []
+        for (b_, a, b), (ia, ib) in zip(drawn, pairs, strict=True):
+            if b_ != band:
+                continue
+            got = found.get((names[ia], names[ib]))
+            ok = got is not None and got[0] is not None and got[1] >= MIN_INLIERS
+            errors.append(angle(got[0].T @ (R[b] @ R[a].T)) if ok else 180.0)
+            inliers.append(0 if got is None else got[1])
+        if errors:
+            e = np.asarray(errors)
+            rows.append({"set": set_name, "frontend": fe, "band": f"{lo:.0f}-{min(hi, 180):.0f}",
+                         "pairs": len(e), "acc15": float(np.mean(e < 15)),
+                         "acc30": float(np.mean(e < 30)),
+                         "inliers": float(np.median(inliers)),
+                         "s_photo": per_photo, "s_pair": per_pair})
+    return rows
+
+
+def set_variants(folder: Path, n: int, frontend: str, seed: int = 0) -> list[dict]:
+    """N evenly spaced photos of the set: SIFT alone, the learned matches joined to SIFT's, and
+    the learned matches alone (every pair) -> a row each."""
+    from relpose_cli.inference import learned_geometry
+    from relpose_cli.inference.colmap_engine import reconstruct
+
+    ps = load_photo_set(folder, box="whole")
+    keep = [int(k) for k in np.linspace(0, len(ps), n, endpoint=False)]
+    paths = [ps.paths[k] for k in keep]
+    sizes = [ps.sizes[k] for k in keep]
+    truth = [ps.gt[ps.names[k]].R for k in keep]
+    rows = []
+    for label, fe, join in (("sift", None, True), ("joined", frontend, True),
+                            ("separate", frontend, False)):
+        old = learned_geometry.JOIN
+        learned_geometry.JOIN = join
+        try:
+            t = time.perf_counter()
+            rec = reconstruct(paths, sizes, orientations=[ps.orientations[k] for k in keep],
+                              seed=seed, frontend=fe)
+            seconds = time.perf_counter() - t
+        finally:
+            learned_geometry.JOIN = old
+        reg = sorted(rec.rotations)
+        e = np.array([angle((rec.rotations[b] @ rec.rotations[a].T).T @ (truth[b] @ truth[a].T))
+                      for a in reg for b in reg if a < b])
+        all_pairs = n * (n - 1) / 2
+        rows.append({"set": folder.name, "n": n, "variant": label, "registered": len(reg),
+                     "mapper": rec.mapper, "acc15": float(np.sum(e < 15) / all_pairs),
+                     "acc30": float(np.sum(e < 30) / all_pairs),
+                     "acc30_registered": float(np.mean(e < 30)) if len(e) else float("nan"),
+                     "seconds": seconds, "learned_s": rec.learned.get("total_s", 0.0),
+                     "learned_pairs": rec.learned.get("pairs", 0)})
+    return rows
+
+
+def bands(args) -> None:
+    """The front ends' two-view rotations by band, and the ways to use learned matches."""
+    frontends = [f for f in args.frontends.split(",") if f]
+    print(machine_load())
+    print("| set | front end | band (deg) | pairs | Acc@15 | Acc@30 | median inliers | "
+          "s / photo | s / pair |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for spec in args.sets if args.per_band > 0 else []:  # --per-band 0: the sets' table only
+        folder = Path(spec)
+        t = time.perf_counter()
+        for row in pair_bands(folder, frontends, args.photos, args.per_band, args.seed):
+            print(f"| {row['set']} | {row['frontend']} | {row['band']} | {row['pairs']} | "
+                  f"{row['acc15']:.2f} | {row['acc30']:.2f} | {row['inliers']:.0f} | "
+                  f"{row['s_photo']:.2f} | {row['s_pair']:.2f} |", flush=True)
+        print(f"<!-- {folder.name}: {time.perf_counter() - t:.0f} s, {machine_load()} -->")
+    ns = [int(n) for n in args.sets_n.split(",") if n]
+    if not ns:
+        return
+    print("\n| set | N | variant | registered | mapper | Acc@15 | Acc@30 | Acc@30 registered | "
+          "s | learned s | learned pairs |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for spec in args.sets:
+        for n in ns:
+            for row in set_variants(Path(spec), n, frontends[0], args.seed):
+                print(f"| {row['set']} | {n} | {row['variant']} | {row['registered']} | "
+                      f"{row['mapper']} | {row['acc15']:.2f} | {row['acc30']:.2f} | "
+                      f"{row['acc30_registered']:.2f} | {row['seconds']:.1f} | "
+                      f"{row['learned_s']:.1f} | {row['learned_pairs']} |", flush=True)
+            print(f"<!-- {machine_load()} -->")
+
+
 # ---------------------------------------------------------------- renders
 
 
@@ -433,8 +639,17 @@ def main() -> None:
     a.add_argument("draw", help='"uniform" or "random K"')
     a.add_argument("--runs", type=int, default=6)
     a.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "relpose-battery")
+    b = sub.add_parser("bands", help="front ends by band of the true angle (issue 47)")
+    b.add_argument("sets", nargs="+", help="posed sets: images/ and cameras_gt.json")
+    b.add_argument("--frontends", default="xfeat+lighterglue")
+    b.add_argument("--photos", type=int, default=16, help="evenly spaced photos a set")
+    b.add_argument("--per-band", type=int, default=10)
+    b.add_argument("--sets-n", default="", help="N for the joined / separate comparison")
+    b.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    if args.cmd == "render":
+    if args.cmd == "bands":
+        bands(args)
+    elif args.cmd == "render":
         from captures import render_all
 
         render_all(args.out, args.views)
