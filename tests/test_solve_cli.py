@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -132,3 +133,14 @@ def test_bad_inputs_fail_cleanly(tmp_path, weights, monkeypatch):
     res = runner.invoke(app, ["solve", str(root), "--out", str(out), "--weights", str(bad)])
     assert res.exit_code == 2 and "not a valid PyTorch file" in res.output
     assert started == []  # both caught before the reconstruction starts
+
+
+def test_solve_names_its_front_end_or_refuses_an_unknown_one(tmp_path):
+    from relpose_cli.inference.options import SolveOptions
+
+    assert SolveOptions(frontend="off").validate().geometry_frontend() is None
+    mug = Path(__file__).resolve().parents[1] / "sample_images" / "mug"
+    res = runner.invoke(app, ["solve", str(mug), "--out", str(tmp_path / "c.json"),
+                              "--frontend", "superglue"])
+    assert res.exit_code == 2 and "unknown --frontend 'superglue'" in res.output
+    assert not (tmp_path / "c.json").exists()
