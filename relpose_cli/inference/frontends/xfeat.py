@@ -109,7 +109,6 @@ class XFeatLighterGlue:
             out = self.glue(data, min_conf=self.conf.min_conf)
         return out["matches"][0].cpu().numpy().astype(np.int64).reshape(-1, 2)
 
-
     def similarity(self, a: Features, b: Features) -> float:
         """Mutual nearest neighbours of the two photos' descriptors (XFeat's own matcher,
         milliseconds against LighterGlue's fraction of a second)."""
@@ -123,4 +122,5 @@ class XFeatLighterGlue:
 
 
 def load(conf: FrontendConf) -> XFeatLighterGlue:
+    """The front end of `conf` (its weights read from the wheel)."""
     return XFeatLighterGlue(conf)
