@@ -143,6 +143,12 @@ def _solve(photo_set, opts: SolveOptions, weights, focal, distance, old, bar,
     cams, fields = geometry_cameras(cams, recon.sparse if recon is not None else None, from_rec,
                                     distance, camera_groups(photo_set.sizes,
                                                             photo_set.camera_models))
+    if model is not None and recon is not None and recon.two_view:
+        from relpose_cli.inference.two_view import sources
+
+        kinds = sources(cams.R, [f["source"] for f in fields], recon.two_view)
+        for f, kind in zip(fields, kinds, strict=True):
+            f["source"] = kind
     return Solution(cams, photo_set, focal_source, gt_accuracy(photo_set, cams.R), recon,
                     fields)
 

@@ -11,7 +11,9 @@
 }
 "box": the object box the network's crop was cut around, in displayed-photo pixels; "box_source"
 says where it came from: "bboxes" | "masks" | "auto" (estimated) | "whole" (the whole image).
-"source": where the rotation came from: "reconstruction" (the photos' geometry) | "learned";
+"source": where the rotation came from: "reconstruction" (the photos' geometry) | "two-view" (a
+photo no mapper registered, within 5° of a verified two-view rotation to another placed one) |
+"learned";
 "translation": "object-facing" (t = (0, 0, d)) | "reconstruction" (the geometry's own, in the
 same frame: the object's centre at the origin, the reconstructed cameras' mean distance d);
 "camera": the camera group (one per image size and EXIF phone model; images of a group share
@@ -34,7 +36,7 @@ from relpose_cli.io import write_text_atomic
 
 FORMAT = "relpose.cameras/2"
 READ_FORMATS = ("relpose.cameras/1", FORMAT)
-FIELD_VALUES = {"source": ("reconstruction", "learned"),
+FIELD_VALUES = {"source": ("reconstruction", "two-view", "learned"),
                 "translation": ("object-facing", "reconstruction")}
 CONVENTION = (
     "opencv world-to-camera: x_cam = R_cam_from_world @ X_world + t; camera +X right, +Y down, "

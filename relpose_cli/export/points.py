@@ -29,7 +29,7 @@ from relpose_cli.geometry.cameras import Cameras
 from relpose_cli.inference.sparse_model import SparseImage, SparseModel
 from relpose_cli.log import logger
 
-SOURCES = ("reconstruction", "learned")
+SOURCES = ("reconstruction", "two-view", "learned")
 TRANSLATIONS = ("reconstruction", "object-facing")
 MAX_ERROR = 4.0  # px, COLMAP's triangulation filter
 MIN_ANGLE = 1.5  # degrees, COLMAP's triangulation filter

@@ -102,6 +102,8 @@ class Reconstruction:
     # the learned front end's run where SIFT left photos out (`learned_geometry`: its name,
     # pairs, seconds per step); empty where it did not run
     learned: dict = field(default_factory=dict)
+    # {(i, j): two_view.TwoView} of the verified pairs with an unregistered photo
+    two_view: dict = field(default_factory=dict)
 
 
 def extraction_threads(n: int, cores: int | None = None) -> int:
@@ -432,6 +434,11 @@ def _reconstruct(pycolmap, paths, sizes, boxes, orientations, seed: int,
                                 staged.scales, seed, results)
                 best, model = choose(results)
             best.learned = learned
+            if len(best.rotations) < len(names):
+                from relpose_cli.inference.two_view import verified_rotations
+
+                best.two_view = verified_rotations(pycolmap, db, tmp_path, names,
+                                                   sorted(best.rotations), seed)
             if model is not None and KEEP_MODEL:
                 try:
                     # the points keep the mapper's colours (COLMAP averages each point's

@@ -49,6 +49,8 @@ def colmap_only_rotations(recon, n: int, geometry: str = "only") -> GeometryResu
                 "colmap_registered": len(registered),
                 "colmap_weak": len(recon.weak),
                 "colmap_verified_edges": recon.verified_edges}
+    if getattr(recon, "learned", None):  # the learned front end's run: pairs, seconds a step
+        settings["colmap_learned"] = dict(recon.learned)
     if geometry == "auto":
         settings["colmap_used"] = True
     return GeometryResult(R, confidence, settings)

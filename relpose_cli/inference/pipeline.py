@@ -201,7 +201,9 @@ def colmap_hybrid_rotations(
     model contradicts (`learned_check`); they are placed like unregistered ones. A well
     supported camera is never dropped.
 
-    recon: a `colmap_engine.Reconstruction` of the same N images. The learned solve is
+    recon: a `colmap_engine.Reconstruction` of the same N images; its `two_view` rotations
+    (pairs with an unregistered photo) join the learned energies (`two_view.TwoViewTerm`)
+    unless `pair_term` or `scorer` is given. The learned solve is
     `estimate_rotations` with the same options; with fewer than MIN_REGISTERED registered
     images it is the result, bit for bit. Otherwise the learned solution is rotated onto
     COLMAP's frame (the rotation that best maps its registered cameras onto COLMAP's), those
@@ -211,7 +213,12 @@ def colmap_hybrid_rotations(
     """
     opts.validate()
     n = images.shape[0]
+    pairs = {ab: tv for ab, tv in getattr(recon, "two_view", {}).items() if max(ab) < n}
     if scorer is None:
+        if pair_term is None and pairs:
+            from relpose_cli.inference.two_view import TwoViewTerm
+
+            pair_term = TwoViewTerm(n, pairs)
         scorer = build_scorer(model, images, opts, progress, pair_term)
     registered = {k: torch.as_tensor(R, dtype=torch.float64) for k, R in recon.rotations.items()
                   if 0 <= k < n}
@@ -223,7 +230,10 @@ def colmap_hybrid_rotations(
              "colmap_registered": len(registered),
              "colmap_weak": len(weak),  # registered, not well supported
              "colmap_contradicted": contradicted,  # the learned model's veto (learned_check)
-             "colmap_verified_edges": recon.verified_edges}
+             "colmap_verified_edges": recon.verified_edges,
+             "two_view_pairs": len(pairs)}  # pairs whose two-view rotation is an energy
+    if getattr(recon, "learned", None):  # the learned front end's run: pairs, seconds a step
+        extra["colmap_learned"] = dict(recon.learned)
     for k in contradicted:
         del registered[k]
     if contradicted:
