@@ -90,24 +90,16 @@ def _verified_rotations(pycolmap, database, work, names, registered, seed, min_i
     options.ransac.random_seed = seed
     options.compute_relative_pose = True
     pycolmap.verify_matches(copy, pairs_file, options)
+    from relpose_cli.inference.learned_geometry import two_view_rotations
+
+    again = {(by_id[i], by_id[j]) for i, j in pairs}
     out: dict[tuple[int, int], TwoView] = {}
-    db = pycolmap.Database.open(copy)
-    try:
-        for id1, id2 in pairs:
-            if not db.exists_two_view_geometry(id1, id2):
-                continue
-            g = db.read_two_view_geometry(id1, id2)
-            pose = g.cam2_from_cam1
-            if (pose is None or g.config not in general
-                    or len(g.inlier_matches) < min_inliers):
-                continue
-            a, b = index[by_id[id1]], index[by_id[id2]]
-            R = np.asarray(pose.rotation.matrix(), np.float64)  # R_b @ R_a.T
-            if a > b:
-                a, b, R = b, a, R.T
-            out[a, b] = TwoView(R, len(g.inlier_matches))
-    finally:
-        db.close()
+    for (n1, n2), (R, inliers, config) in two_view_rotations(pycolmap, copy).items():
+        if ((n1, n2) not in again or R is None or inliers < min_inliers
+                or config not in ("CALIBRATED", "UNCALIBRATED")):
+            continue
+        a, b = index[n1], index[n2]  # R = R_b @ R_a.T
+        out[min(a, b), max(a, b)] = TwoView(R if a < b else R.T, inliers)
     return out
 
 
