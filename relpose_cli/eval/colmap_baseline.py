@@ -74,9 +74,7 @@ def run_colmap_mappers(image_dir: Path, work_dir: Path, names: Sequence[str], se
     extraction = pycolmap.FeatureExtractionOptions()
     if max_image_size is not None:
         extraction.max_image_size = max_image_size
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = seed
-    pycolmap.set_random_seed(seed)
+    verification = verification_options(seed)
     try:
         pycolmap.extract_features(
             db, image_dir, image_names=list(names),
@@ -88,6 +86,27 @@ def run_colmap_mappers(image_dir: Path, work_dir: Path, names: Sequence[str], se
     except Exception as e:  # COLMAP failures count as "nothing registered", like the paper
         logger.warning("COLMAP failed: %s", e)
         return {m: {} for m in mappers}
+    return map_database(db, image_dir, work_dir, mappers, seed)
+
+
+def verification_options(seed: int = 0):
+    """COLMAP's default two-view verification, RANSAC seeded with `seed` (and COLMAP's global
+    random seed set to it)."""
+    import pycolmap
+
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
+    pycolmap.set_random_seed(seed)
+    return verification
+
+
+def map_database(db: Path, image_dir: Path, work_dir: Path,
+                 mappers: Sequence[str] = ("incremental", "global"), seed: int = 0,
+                 ) -> dict[str, dict[str, np.ndarray]]:
+    """COLMAP's mappers (`run_colmap_mappers`' options) on a matched and verified database:
+    {mapper: {name: R_cam_from_world} of its largest model}, {} where it fails."""
+    import pycolmap
+
     out: dict[str, dict[str, np.ndarray]] = {}
     for mapper in mappers:
         sparse = work_dir / f"sparse-{mapper}"

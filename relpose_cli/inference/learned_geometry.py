@@ -106,12 +106,15 @@ def _affine(xy: np.ndarray) -> np.ndarray:
 def learned_database(pycolmap, conf_name: str, source: Path, target: Path, images: Path,
                      masks: Path | None, names: Sequence[str], registered: Sequence[int],
                      seed: int, join: bool | None = None,
-                     pairs: Sequence[tuple[int, int]] | None = None) -> dict | None:
+                     pairs: Sequence[tuple[int, int]] | None = None,
+                     verify: bool = True) -> dict | None:
     """Write `target`: `source` (SIFT's database, a camera per image) with the front end's
     keypoints and verified matches (see the module); returns timings and counts, or None after
     one warning when the front end cannot run (`target` is then removed). join: None = JOIN;
     pairs: the photo pairs to match instead of `pairs_to_match`'s `shortlist` (a bench's
-    sample, matched in full)."""
+    sample, matched in full); verify=False: the matches unverified, their pairs listed in the
+    pairs file beside `target` (`target.with_suffix(".pairs.txt")`) for the caller's own
+    verification."""
     join = JOIN if join is None else join
     choosers = None  # the photos whose best partners LighterGlue matches (`shortlist`)
     if pairs is None:
@@ -119,7 +122,7 @@ def learned_database(pycolmap, conf_name: str, source: Path, target: Path, image
         choosers = set(range(len(names))) - set(registered) if join else set(range(len(names)))
     try:
         return _learned_database(pycolmap, conf_name, source, target, images, masks, names,
-                                 pairs, seed, join, choosers)
+                                 pairs, seed, join, choosers, verify)
     except Exception as e:  # noqa: BLE001 - the front end may fail any way; SIFT's result stands
         logger.warning("the learned front end %s failed (%s: %s); keeping SIFT's reconstruction",
                        conf_name, type(e).__name__, e)
@@ -128,7 +131,7 @@ def learned_database(pycolmap, conf_name: str, source: Path, target: Path, image
 
 
 def _learned_database(pycolmap, conf_name, source, target, images, masks, names, pairs,
-                      seed, join, choosers) -> dict:
+                      seed, join, choosers, verify=True) -> dict:
     from relpose_cli.inference import frontends
 
     start = time.perf_counter()
@@ -156,7 +159,8 @@ def _learned_database(pycolmap, conf_name, source, target, images, masks, names,
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = seed
     verification.compute_relative_pose = True  # the pair's rotation (its default: False)
-    pycolmap.verify_matches(target, pairs_file, verification)
+    if verify:
+        pycolmap.verify_matches(target, pairs_file, verification)
     done = time.perf_counter()
     return {"frontend": conf_name, "pairs": len(pairs), "load_s": loaded - start,
             "extract_s": extracted - loaded, "match_s": matched - extracted,
