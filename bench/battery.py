@@ -22,7 +22,18 @@ registers are drawn). Per cell (set, N) the uniform frames and --draws random dr
   cams.json takes from the reconstruction (`source` "reconstruction");
 - `learned`: the learned model alone (`--geometry off`), and on the same pairwise table the
   learned check's verdict on the default's weakly supported cameras (right: it contradicts a
-  camera > 30 degrees off, or passes one that is not).
+  camera > 30 degrees off, or passes one that is not);
+- `reference3`: `reference` RUNS (3) times, the rule for both references on real cells at
+  N <= 20 (the global mapper varies from run to run): each mapper's entry is its median run by
+  Acc@30, with that run's registrations, every run's numbers under "runs" (`median_runs`);
+- `hloc`: the learned-matches reference, the same COLMAP pipeline with the learned front end
+  instead of SIFT and nothing of relpose, what a user who assembles hloc would run: COLMAP's
+  import (a default SIMPLE_RADIAL camera per image), XFeat + LighterGlue (HLOC_CONF: 2,048
+  points, at most 1000 px) on every photo once and every pair once, matches kept inside the
+  reference's binarized masks (`learned_geometry.learned_database`, the learned matches alone),
+  then RUNS times COLMAP's verification (`pycolmap.verify_matches`, seeded as the reference)
+  and both mappers on a fresh copy of that database, kept as reference3's; the row adds the
+  front end's seconds a photo (`extract_s_photo`) and a pair (`match_s_pair`).
 
 `bands` (issue 47) compares the front ends by band of the true relative angle on posed sets
 (`pair_bands`): photo pairs drawn in each band (BANDS) among --photos evenly spaced photos;
@@ -37,7 +48,11 @@ with a database of the learned matches alone on every pair.
 
 Rows are appended to --jsonl one per (set, N, draw, method) and skipped when already there, so
 a run can stop and go on. `report` prints the per-cell means with standard errors and checks the
-acceptance rules of the hybrid v3 issue draw by draw.
+acceptance rules of the hybrid v3 issue draw by draw; a draw's reference3 row stands for its
+reference row; the hloc columns take per draw the better mapper among those registering at
+least 80 % of the photos (0 where neither does, as the verdict's floor), and a second table
+counts the cells by N where the default beats, ties (within 2 points) or loses to it; a line
+gives the default's mean Acc@30 on the real cells (posed/, CO3D) at N = 3, 5, 10.
 """
 
 from __future__ import annotations
@@ -61,8 +76,14 @@ from common import linked, machine_load, write_reference  # noqa: E402
 from relpose_cli.data.folder import GT_FILE, load_photo_set  # noqa: E402
 from relpose_cli.data.sampling import draws  # noqa: E402
 
-METHODS = ("reference", "default", "learned")
+METHODS = ("reference", "default", "learned")  # run's default; also "reference3", "hloc"
 REFERENCE_SIZE = 1000  # SIFT's cap of the reference pipeline, as in the issue
+MAPPERS = ("incremental", "global")
+# reference3 and hloc run the reference this many times a draw and keep each mapper's median
+# run by Acc@30 (issue 47, real cells at N <= 20): the global mapper varies from run to run
+RUNS = 3
+HLOC_CONF = "xfeat+lighterglue"  # hloc's reference: the learned front end (2,048 points, 1000 px)
+CO3D = ("backpack", "chair", "hydrant", "plant")  # with "posed/": the real sets' labels
 
 
 # ---------------------------------------------------------------- sets
@@ -159,25 +180,102 @@ def scores(R: np.ndarray, R_gt: np.ndarray) -> dict[str, float]:
     return {"acc15": acc[15.0], "acc30": acc[30.0]}
 
 
+def binary_masks(folder: Path, masks: bool, names: list[str], dst: Path) -> Path | None:
+    """dst: the draw's masks as COLMAP mask files (<image name>.png), binarized at half scale
+    as the reference passes them; None where the cell has no masks."""
+    if not (masks and (folder / "masks").is_dir()):
+        return None
+    dst.mkdir()
+    for name in names:
+        m = Image.open(folder / "masks" / (Path(name).stem + ".png")).convert("L")
+        m.point(lambda v: 255 if v > 127 else 0).save(dst / f"{name}.png")
+    return dst
+
+
+def mapper_scores(regs: dict[str, dict[str, np.ndarray]], names: list[str],
+                  R_gt: np.ndarray) -> dict:
+    """{mapper: {"registered", "acc15", "acc30"}}, unregistered photos at the identity."""
+    out = {}
+    for mapper, reg in regs.items():
+        R = np.stack([reg.get(n, np.eye(3)) for n in names])
+        out[mapper] = {"registered": len(reg), **scores(R, R_gt)}
+    return out
+
+
 def run_reference(folder: Path, masks: bool, R_gt: np.ndarray, names: list[str]) -> dict:
     from relpose_cli.eval.colmap_baseline import run_colmap_mappers
 
     t = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="relpose-ref-") as tmp:
-        mask_dir = None
-        if masks and (folder / "masks").is_dir():
-            mask_dir = Path(tmp) / "masks"
-            mask_dir.mkdir()
-            for name in names:
-                m = Image.open(folder / "masks" / (Path(name).stem + ".png")).convert("L")
-                m.point(lambda v: 255 if v > 127 else 0).save(mask_dir / f"{name}.png")
+        mask_dir = binary_masks(folder, masks, names, Path(tmp) / "masks")
         regs = run_colmap_mappers(folder / "images", Path(tmp), names, 0,
                                   max_image_size=REFERENCE_SIZE, mask_dir=mask_dir)
-    row: dict = {"seconds": time.perf_counter() - t}
-    for mapper, reg in regs.items():
-        R = np.stack([reg.get(n, np.eye(3)) for n in names])
-        row[mapper] = {"registered": len(reg), **scores(R, R_gt)}
+    return {"seconds": time.perf_counter() - t, **mapper_scores(regs, names, R_gt)}
+
+
+def median_runs(runs: list[dict], seconds: float) -> dict:
+    """A row of several runs of a reference: each mapper's entry is its median run by Acc@30
+    (the middle one of an odd count, the lower middle of an even one; ties in run order), with
+    that run's registrations; every run's numbers under "runs"."""
+    row: dict = {"seconds": seconds}
+    for mapper in MAPPERS:
+        ranked = sorted(runs, key=lambda r: r[mapper]["acc30"])
+        row[mapper] = ranked[(len(ranked) - 1) // 2][mapper]
+    row["runs"] = runs
     return row
+
+
+def run_reference3(folder: Path, masks: bool, R_gt: np.ndarray, names: list[str]) -> dict:
+    """The SIFT reference RUNS times: `median_runs`."""
+    t = time.perf_counter()
+    runs = [run_reference(folder, masks, R_gt, names) for _ in range(RUNS)]
+    return median_runs(runs, time.perf_counter() - t)
+
+
+def run_hloc(folder: Path, masks: bool, R_gt: np.ndarray, names: list[str]) -> dict:
+    """The learned-matches reference: the reference pipeline with HLOC_CONF's features (once
+    a photo) and matches (every pair, once) instead of SIFT's, keypoints matched only inside
+    the binarized masks, then RUNS times COLMAP's verification and both mappers on a fresh copy
+    of the matched database (`median_runs`), plus the front end's seconds a photo and a pair."""
+    import pycolmap
+
+    from relpose_cli.eval.colmap_baseline import map_database, verification_options
+    from relpose_cli.inference.learned_geometry import learned_database
+
+    t = time.perf_counter()
+    images = folder / "images"
+    pairs = [(a, b) for a in range(len(names)) for b in range(a + 1, len(names))]
+    with tempfile.TemporaryDirectory(prefix="relpose-hloc-") as tmp:
+        tmp_path = Path(tmp)
+        mask_dir = binary_masks(folder, masks, names, tmp_path / "masks")
+        cameras = tmp_path / "cameras.db"  # COLMAP's import: a default camera per image
+        pycolmap.Database.open(cameras).close()
+        pycolmap.import_images(cameras, images, camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                               image_names=list(names))
+        matched = tmp_path / "matched.db"
+        stats = learned_database(pycolmap, HLOC_CONF, cameras, matched, images, mask_dir, names,
+                                 [], 0, join=False, pairs=pairs, verify=False)
+        if stats is None:
+            raise RuntimeError(f"the front end {HLOC_CONF} failed (the warning above)")
+        runs = []
+        for k in range(RUNS):
+            t_run = time.perf_counter()
+            work = tmp_path / f"run{k}"
+            work.mkdir()
+            shutil.copyfile(matched, work / "database.db")
+            pycolmap.verify_matches(work / "database.db", matched.with_suffix(".pairs.txt"),
+                                    verification_options(0))
+            regs = map_database(work / "database.db", images, work)
+            runs.append({"seconds": time.perf_counter() - t_run,
+                         **mapper_scores(regs, names, R_gt)})
+    row = median_runs(runs, time.perf_counter() - t)
+    row.update(extract_s_photo=stats["extract_s"] / len(names),
+               match_s_pair=stats["match_s"] / len(pairs), pairs=len(pairs),
+               matches=stats["matches"], load_s=stats["load_s"])
+    return row
+
+
+REFERENCES = {"reference": run_reference, "reference3": run_reference3, "hloc": run_hloc}
 
 
 def run_default(folder: Path, R_gt: np.ndarray) -> tuple[dict, object]:
@@ -274,8 +372,8 @@ def run(args) -> None:
                     link_draw(root, names, masks, folder)
                     sol = None
                     for method in todo:
-                        if method == "reference":
-                            row = run_reference(folder, masks, R_gt, names)
+                        if method in REFERENCES:
+                            row = REFERENCES[method](folder, masks, R_gt, names)
                         else:
                             if sol is None:  # the learned row needs the default's solution
                                 drow, sol = run_default(folder, R_gt)
@@ -316,9 +414,11 @@ def write(path: Path, label: str, n: int, draw: str, method: str, row: dict) -> 
 
 
 def brief(method: str, row: dict) -> str:
-    if method == "reference":
+    if method in REFERENCES:
+        times = (f"; {row['extract_s_photo']:.2f} s a photo, {row['match_s_pair']:.2f} s a pair"
+                 if "match_s_pair" in row else "")
         return " ".join(f"{m} {row[m]['registered']} reg Acc@30 {row[m]['acc30']:.2f}"
-                        for m in ("incremental", "global")) + f" ({row['seconds']:.0f} s)"
+                        for m in MAPPERS) + f" ({row['seconds']:.0f} s{times})"
     extra = f" kept {row['kept']}" if "kept" in row else ""
     return f"Acc@30 {row['acc30']:.2f}{extra} ({row['seconds']:.0f} s)"
 
@@ -339,7 +439,52 @@ def accs(rows: list[dict]) -> str:
             f"({mean_se([r['acc15'] for r in rows])})")
 
 
+def dense_best(row: dict, n: int) -> dict | None:
+    """A reference row's better mapper entry by Acc@30 among the mappers registering at least
+    80 % of the n photos (None: neither does)."""
+    return max((row[m] for m in MAPPERS if row[m]["registered"] >= 0.8 * n),
+               key=lambda e: e["acc30"], default=None)
+
+
+def is_real(label: str) -> bool:
+    """Whether a set label is a real capture: posed/ or a CO3D sequence."""
+    return label.startswith("posed/") or label.split("/")[0] in CO3D
+
+
+def hloc_columns(rows: dict, s: str, n: int, full: list[str]) -> tuple[str, float | None]:
+    """The hloc reference's report columns on a cell's draws `full` (its Acc@30 (Acc@15), per
+    draw the `dense_best` mapper, 0 where neither registers 80 %; registered inc / glob;
+    median seconds), and the default's mean Acc@30 minus it on those draws (None: no rows)."""
+    with_h = [d for d in full if (s, n, d, "hloc") in rows]
+    if not with_h:
+        return "– | – | –", None
+    hl = [rows[(s, n, d, "hloc")] for d in with_h]
+    best = [dense_best(r, n) or {"acc30": 0.0, "acc15": 0.0} for r in hl]
+    sparse = sum(dense_best(r, n) is None for r in hl)
+    col = accs(best) + (f" [{sparse} < 80 %]" if sparse else "")
+    if len(hl) < len(full):
+        col += f" [{len(hl)} of {len(full)} draws]"
+    reg = " / ".join(f"{np.mean([r[m]['registered'] for r in hl]):.1f}" for m in MAPPERS)
+    gap = (np.mean([rows[(s, n, d, "default")]["acc30"] for d in with_h])
+           - np.mean([b["acc30"] for b in best]))
+    return f"{col} | {reg} | {np.median([r['seconds'] for r in hl]):.0f}", float(gap)
+
+
+def by_n_table(title: str, by_n: dict[int, list[float]]) -> None:
+    """Cells by N where the default's mean Acc@30 is more than 2 points above / within 2 /
+    below a reference's (`by_n`: the gaps)."""
+    print(f"\nthe default against {title}, cells by N (mean Acc@30 more than 2 points above / "
+          "within 2 / below):\n")
+    print("| N | cells | beats | ties | loses |")
+    print("|---|---|---|---|---|")
+    for n, gaps in sorted(by_n.items()):
+        g = np.asarray(gaps)
+        print(f"| {n} | {len(g)} | {int((g > 0.02).sum())} | {int((abs(g) <= 0.02).sum())} | "
+              f"{int((g < -0.02).sum())} |")
+
+
 def report(files: list[Path]) -> None:
+    """The per-cell table, the acceptance checks, and the default against the references."""
     rows: dict = {}
     for path in files:
         for line in path.read_text().splitlines():
@@ -349,19 +494,27 @@ def report(files: list[Path]) -> None:
     print("Acc@30 (Acc@15) (%, mean ± standard error over draws); registered / kept: mean "
           "cameras; seconds: median per draw\n")
     print("| set | N | draws | COLMAP inc | COLMAP global | learned | default | reg inc / glob"
-          " / kept | s ref / default / learned | verdict |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          " / kept | s ref / default / learned | verdict | hloc | hloc reg inc / glob | "
+          "s hloc |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     short, fewer, check = [], [], {"right": 0, "wrong": 0, "weak": 0}
     by_n: dict[int, list[float]] = {}  # default - the better COLMAP mapper, per cell
+    by_n_hloc: dict[int, list[float]] = {}  # default - the hloc reference, per cell
+    real: dict[int, list[float]] = {}  # the default's mean Acc@30 on the real cells
+    median_of = 0  # draws whose SIFT columns are reference3's (the median of RUNS runs)
     for s, n in cells:
         ds = sorted({d for s2, n2, d, _ in rows if (s2, n2) == (s, n)})
         # a cell's draws with the reference and the default rows; the learned rows may be
         # missing from some where the learned model alone was too slow to run (N = 100): its
         # column then says on how many draws, and the default is held to it on those
-        full = [d for d in ds if all((s, n, d, m) in rows for m in ("reference", "default"))]
+        # (reference3's rows, where a draw has them, stand for its reference row)
+        sift = {d: rows.get((s, n, d, "reference3")) or rows.get((s, n, d, "reference"))
+                for d in ds}
+        full = [d for d in ds if sift[d] is not None and (s, n, d, "default") in rows]
         if not full:
             continue
-        ref = [rows[(s, n, d, "reference")] for d in full]
+        ref = [sift[d] for d in full]
+        median_of += sum((s, n, d, "reference3") in rows for d in full)
         dft = [rows[(s, n, d, "default")] for d in full]
         with_lrn = [d for d in full if (s, n, d, "learned") in rows]
         lrn = [rows[(s, n, d, "learned")] for d in with_lrn]
@@ -375,10 +528,14 @@ def report(files: list[Path]) -> None:
         inc = [r["incremental"]["acc30"] for r in ref]
         glob = [r["global"]["acc30"] for r in ref]
         # per draw, the better COLMAP mapper among those registering >= 80 %
-        dense = [max((r[m]["acc30"] for m in ("incremental", "global")
-                      if r[m]["registered"] >= 0.8 * n), default=None) for r in ref]
+        dense = [None if (b := dense_best(r, n)) is None else b["acc30"] for r in ref]
         a_def = np.mean([f["acc30"] for f in dft])
         by_n.setdefault(n, []).append(a_def - max(np.mean(inc), np.mean(glob)))
+        if is_real(s):
+            real.setdefault(n, []).append(a_def)
+        hloc, gap = hloc_columns(rows, s, n, full)
+        if gap is not None:
+            by_n_hloc.setdefault(n, []).append(gap)
         if sum(v is not None for v in dense) * 2 > len(dense):
             floor = np.mean([v if v is not None else 0.0 for v in dense]) - 0.02
             rule = "COLMAP"
@@ -401,7 +558,7 @@ def report(files: list[Path]) -> None:
               f"{accs([r['global'] for r in ref])} | {learned} | {accs(dft)}"
               f" | {np.mean([r['incremental']['registered'] for r in ref]):.1f} / "
               f"{np.mean([r['global']['registered'] for r in ref]):.1f} / "
-              f"{np.mean([f['kept'] for f in dft]):.1f} | {seconds} | {verdict} |")
+              f"{np.mean([f['kept'] for f in dft]):.1f} | {seconds} | {verdict} | {hloc} |")
     print(f"\ndraws where the default keeps fewer cameras than the better COLMAP mapper "
           f"registers: {len(fewer)}")
     for line in fewer:
@@ -411,14 +568,16 @@ def report(files: list[Path]) -> None:
         print("  " + line)
     print(f"learned check on weak cameras: {check['weak']} weak, right {check['right']}, "
           f"wrong {check['wrong']}")
-    print("\nthe default against the better COLMAP mapper, cells by N (mean Acc@30 more than 2 "
-          "points above / within 2 / below):\n")
-    print("| N | cells | beats | ties | loses |")
-    print("|---|---|---|---|---|")
-    for n, gaps in sorted(by_n.items()):
-        g = np.asarray(gaps)
-        print(f"| {n} | {len(g)} | {int((g > 0.02).sum())} | {int((abs(g) <= 0.02).sum())} | "
-              f"{int((g < -0.02).sum())} |")
+    if median_of:
+        print(f"the SIFT columns on {median_of} draws: reference3's, each mapper's median of "
+              f"{RUNS} runs by Acc@30")
+    print("the default's mean Acc@30 on the real cells (posed/, CO3D): " + ", ".join(
+        f"N = {n}: {100 * np.mean(real[n]):.1f} % ({len(real[n])} cells)"
+        for n in (3, 5, 10) if n in real))
+    by_n_table("the better COLMAP mapper", by_n)
+    if by_n_hloc:
+        by_n_table("the hloc reference (per draw the better mapper registering >= 80 %, else 0)",
+                   by_n_hloc)
 
 
 # ---------------------------------------------------------------- front ends by band
@@ -629,7 +788,8 @@ def main() -> None:
     p.add_argument("--ns", default="3,5,10,20")
     p.add_argument("--draws", type=int, default=4, help="random draws besides uniform")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--methods", default=",".join(METHODS),
+                   help="of reference, default, learned, reference3, hloc")
     p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "relpose-battery")
     q = sub.add_parser("report", help="the tables from --jsonl rows")
     q.add_argument("files", type=Path, nargs="+")
@@ -655,6 +815,9 @@ def main() -> None:
         render_all(args.out, args.views)
     elif args.cmd == "run":
         args.methods = [m for m in args.methods.split(",") if m]
+        unknown = set(args.methods) - set(METHODS) - set(REFERENCES)
+        if unknown:
+            raise SystemExit(f"unknown --methods {sorted(unknown)}")
         args.cache.mkdir(parents=True, exist_ok=True)
         run(args)
     elif args.cmd == "again":
