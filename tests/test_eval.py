@@ -343,3 +343,52 @@ def test_synthetic_renders_without_background_photos_say_so(monkeypatch, caplog)
         synthetic_dataset(n_objects=1, n_views=3, image_size=32, categories=["ball"])
     warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert len(warnings) == 1 and "no background photos" in warnings[0].getMessage()
+
+
+@pytest.fixture
+def battery(monkeypatch):
+    """bench/battery.py as a module (it puts bench/ on sys.path: undone after the test)."""
+    import importlib.util
+    import sys
+
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    path = Path(__file__).resolve().parents[1] / "bench" / "battery.py"
+    spec = importlib.util.spec_from_file_location("battery_under_test", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop("common", None)
+
+
+def _entry(registered: int, acc30: float) -> dict:
+    return {"registered": registered, "acc15": acc30 / 2, "acc30": acc30}
+
+
+def test_battery_keeps_each_mappers_median_run_by_acc30(battery):
+    runs = [{"seconds": 1.0, "incremental": _entry(3, 0.5), "global": _entry(2, 0.3)},
+            {"seconds": 1.0, "incremental": _entry(1, 0.1), "global": _entry(5, 0.3)},
+            {"seconds": 1.0, "incremental": _entry(4, 0.9), "global": _entry(0, 0.2)}]
+    row = battery.median_runs(runs, 3.0)
+    assert row["incremental"] == _entry(3, 0.5)  # the middle Acc@30, with its registrations
+    assert row["global"] == _entry(2, 0.3)  # a tie: the first run of the two
+    assert row["runs"] == runs and row["seconds"] == 3.0
+
+
+def test_battery_report_takes_reference3_and_the_hloc_reference(battery, tmp_path, capsys):
+    cell = {"set": "posed/x", "n": 5, "draw": "uniform", "seconds": 1.0}
+    rows = [{"method": "reference", "incremental": _entry(5, 0.1), "global": _entry(0, 0.0)},
+            {"method": "reference3", "incremental": _entry(5, 0.6), "global": _entry(0, 0.0),
+             "runs": []},
+            {"method": "default", "acc30": 0.7, "acc15": 0.5, "kept": 5},
+            {"method": "hloc", "incremental": _entry(5, 0.4), "global": _entry(5, 0.9),
+             "runs": []}]
+    (tmp_path / "rows.jsonl").write_text("".join(json.dumps({**cell, **r}) + "\n"
+                                                 for r in rows))
+    battery.report([tmp_path / "rows.jsonl"])
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("| posed/x | 5 |"))
+    cols = [c.strip() for c in line.strip("|").split("|")]
+    assert cols[3:5] == ["60 (30)", "0 (0)"]  # reference3's, not reference's
+    assert cols[10:] == ["90 (45)", "5.0 / 5.0", "1"]  # hloc: its better mapper, the global
+    assert "N = 5: 70.0 % (1 cells)" in out
+    assert "| 5 | 1 | 0 | 0 | 1 |" in out.split("the hloc reference")[1]  # 70 against 90
