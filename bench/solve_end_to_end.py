@@ -10,7 +10,14 @@ a fresh process, timed from start to exit:
 - the reference pipeline on the same photos, what people run (pycolmap 4.2 with its defaults
   except SIFT on at most 1000 px: extraction, exhaustive matching, the incremental mapper;
   whole images, one camera per image; `eval.colmap_baseline.run_colmap_mappers`);
-- the floor: `python -c "import torch"`.
+- the floor: `python -c "import torch"`;
+- under each solve row but `--geometry off`, the learned front end's part of that solve (it
+  runs where SIFT registers at least MIN_REGISTERED photos but not all: extraction, matching,
+  verification, mapping again; `total_s` of cams.json's solver "colmap_learned", read after
+  every round): the median and range over the rounds it ran in, ÷ COLMAP (the SIFT pipeline
+  on the same photos), in how many rounds it ran, its pairs, seconds a photo (extraction) and
+  a pair (matching), the four steps' medians and its share of the solve's median; "did not
+  run" where it ran in none.
 The package's modules are byte-compiled first, as `pip install` does (an editable install
 under PYTHONDONTWRITEBYTECODE, as on the development machine, compiles them at every start:
 ~0.1 s, and the reference's script imports the package too). Ratios are to COLMAP and to the
@@ -24,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import compileall
+import json
 import os
 import statistics
 import subprocess
@@ -86,6 +94,27 @@ def _subset(folder: Path, n: int | None, dst: Path) -> Path:
     return dst
 
 
+def _front_end(cams: Path) -> dict | None:
+    """The learned front end's counts and seconds in a solve's cams.json (solver
+    "colmap_learned"), None where it did not run."""
+    return (json.loads(cams.read_text()).get("solver") or {}).get("colmap_learned") or None
+
+
+def _front_end_row(runs: list[dict | None], solve: float) -> tuple[list[float], str]:
+    """(total seconds of the rounds it ran in, the result column) of the front end's row."""
+    ran = [r for r in runs if r]
+    if not ran:
+        return [], f"did not run (0 of {len(runs)} rounds)"
+    med = {k: statistics.median(r[k] for r in ran)
+           for k in ("total_s", "extract_s", "match_s", "verify_s", "map_s", "pairs", "photos")}
+    return [r["total_s"] for r in ran], (
+        f"ran in {len(ran)} of {len(runs)} rounds; {med['pairs']:.0f} pairs; "
+        f"{med['extract_s'] / med['photos']:.3f} s a photo, "
+        f"{med['match_s'] / max(med['pairs'], 1):.3f} s a pair; extract / match / verify / "
+        f"map {med['extract_s']:.2f} / {med['match_s']:.2f} / {med['verify_s']:.2f} / "
+        f"{med['map_s']:.2f} s; {med['total_s'] / solve:.0%} of the solve")
+
+
 def _accuracy(stdout: str) -> str:
     line = next((s.strip() for s in stdout.splitlines() if "Acc@15" in s), "")
     return line.removeprefix("ground truth: ").removesuffix(" (all ordered pairs)")
@@ -117,6 +146,7 @@ def main() -> None:
                 count = len([p for p in images.iterdir() if p.is_file() or p.is_symlink()])
                 rows: dict[str, list[tuple[float, str, float, float]]] = {}
                 loads = []
+                learned: dict[str, list[dict | None]] = {}  # the front end's stats a round
                 for _ in range(args.runs):  # interleaved, so load drifts hit every row alike
                     loads.append(os.getloadavg()[0])
                     rows.setdefault("import torch", []).append(
@@ -127,8 +157,9 @@ def main() -> None:
                         out = tmp_path / "cams.json"
                         cmd = [py, "-m", "relpose_cli", "solve", str(data), "--out", str(out),
                                "--geometry", geometry, *extra]
-                        rows.setdefault(f"relpose solve --geometry {geometry}", []).append(
-                            _timed(cmd))
+                        what = f"relpose solve --geometry {geometry}"
+                        rows.setdefault(what, []).append(_timed(cmd))
+                        learned.setdefault(what, []).append(_front_end(out))
                 med = {k: statistics.median(r[0] for r in v) for k, v in rows.items()}
                 cpu = {k: statistics.median(r[3] for r in v) for k, v in rows.items()}
                 load = f"{min(loads):.1f}–{max(loads):.1f}"
@@ -145,6 +176,14 @@ def main() -> None:
                           f"{cpu[what] / cpu['COLMAP pipeline']:.2f} | {peak:.2f} | {load} | "
                           f"{result} |",
                           flush=True)
+                    if what in learned and not what.endswith(" off"):
+                        times, result = _front_end_row(learned[what], med[what])
+                        cells = (f"{statistics.median(times):.2f} | "
+                                 f"{min(times):.2f}–{max(times):.2f} | "
+                                 f"{statistics.median(times) / med['COLMAP pipeline']:.2f}"
+                                 if times else "– | – | –")
+                        print(f"| {folder.name} | {count} | learned front end in it | {cells} | "
+                              f"– | – | – | – | {load} | {result} |", flush=True)
 
 
 if __name__ == "__main__":
