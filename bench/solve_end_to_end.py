@@ -24,7 +24,7 @@ under PYTHONDONTWRITEBYTECODE, as on the development machine, compiles them at e
 torch import of the same round, so machines of different speed
 compare; the load average is printed with each round, and each process's peak resident memory
 and CPU time (its own, from wait4: the work done, less moved by the shared host's load than
-the wall time).
+the wall time). Each round's times go to stderr as it ends.
 """
 
 from __future__ import annotations
@@ -160,6 +160,9 @@ def main() -> None:
                         what = f"relpose solve --geometry {geometry}"
                         rows.setdefault(what, []).append(_timed(cmd))
                         learned.setdefault(what, []).append(_front_end(out))
+                    print(f"round {len(loads)} of {args.runs}, load {loads[-1]:.1f}: " + ", ".join(
+                        f"{k} {v[-1][0]:.2f} s (CPU {v[-1][3]:.2f})" for k, v in rows.items()),
+                        file=sys.stderr, flush=True)  # a long run stopped early keeps its rounds
                 med = {k: statistics.median(r[0] for r in v) for k, v in rows.items()}
                 cpu = {k: statistics.median(r[3] for r in v) for k, v in rows.items()}
                 load = f"{min(loads):.1f}–{max(loads):.1f}"
