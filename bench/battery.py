@@ -286,9 +286,10 @@ def run_default(folder: Path, R_gt: np.ndarray) -> tuple[dict, object]:
     row = {"seconds": time.perf_counter() - t, **scores(sol.cameras.R, R_gt)}
     sources = [f.get("source") for f in sol.fields] if sol.fields else []
     row["kept"] = sum(s == "reconstruction" for s in sources)
+    row["two_view"] = sum(s == "two-view" for s in sources)
     solver = sol.cameras.meta.get("solver", {})
     for key in ("colmap_mapper", "colmap_registered", "colmap_weak", "colmap_contradicted",
-                "colmap_counts", "colmap_used"):
+                "colmap_counts", "colmap_used", "two_view_pairs"):
         if key in solver:
             row[key] = solver[key]
     return row, sol

@@ -62,44 +62,41 @@ def verified_rotations(pycolmap, database: Path, work: Path, names: Sequence[str
 
 
 def _verified_rotations(pycolmap, database, work, names, registered, seed, min_inliers):
+    from relpose_cli.inference.learned_geometry import two_view_rotations
+
     index = {n: k for k, n in enumerate(names)}
     done = set(registered)
-    general = {pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
-               pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED}
+
+    def usable(inliers: int, config: str) -> bool:
+        return inliers >= min_inliers and config in ("CALIBRATED", "UNCALIBRATED")
+
+    pairs = [(n1, n2) for (n1, n2), (_, inliers, config)
+             in two_view_rotations(pycolmap, database).items()
+             if n1 in index and n2 in index and not (index[n1] in done and index[n2] in done)
+             and usable(inliers, config)]
+    if not pairs:
+        return {}
     copy = work / "two-view.db"
     shutil.copyfile(database, copy)
     db = pycolmap.Database.open(copy)
-    try:
-        by_id = {im.image_id: im.name for im in db.read_all_images()}
-        pairs = []
-        for pair_id, g in zip(*db.read_two_view_geometries(), strict=True):
-            id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
-            a, b = index.get(by_id[id1]), index.get(by_id[id2])
-            if (a is None or b is None or (a in done and b in done) or g.config not in general
-                    or len(g.inlier_matches) < min_inliers):
-                continue
-            db.delete_two_view_geometry(id1, id2)
-            pairs.append((id1, id2))
+    try:  # deleted, so that verification runs on these pairs again
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for n1, n2 in pairs:
+            db.delete_two_view_geometry(ids[n1], ids[n2])
     finally:
         db.close()
-    if not pairs:
-        return {}
     pairs_file = work / "two-view-pairs.txt"
-    pairs_file.write_text("".join(f"{by_id[i]} {by_id[j]}\n" for i, j in pairs))
+    pairs_file.write_text("".join(f"{n1} {n2}\n" for n1, n2 in pairs))
     options = pycolmap.TwoViewGeometryOptions()
     options.ransac.random_seed = seed
     options.compute_relative_pose = True
     pycolmap.verify_matches(copy, pairs_file, options)
-    from relpose_cli.inference.learned_geometry import two_view_rotations
-
-    again = {(by_id[i], by_id[j]) for i, j in pairs}
+    again = set(pairs)
     out: dict[tuple[int, int], TwoView] = {}
     for (n1, n2), (R, inliers, config) in two_view_rotations(pycolmap, copy).items():
-        if ((n1, n2) not in again or R is None or inliers < min_inliers
-                or config not in ("CALIBRATED", "UNCALIBRATED")):
-            continue
-        a, b = index[n1], index[n2]  # R = R_b @ R_a.T
-        out[min(a, b), max(a, b)] = TwoView(R if a < b else R.T, inliers)
+        if (n1, n2) in again and R is not None and usable(inliers, config):
+            a, b = index[n1], index[n2]  # R = R_b @ R_a.T
+            out[min(a, b), max(a, b)] = TwoView(R if a < b else R.T, inliers)
     return out
 
 
@@ -118,7 +115,6 @@ class TwoViewTerm:
                  weight: float = WEIGHT, sigma_deg: float = SIGMA_DEG) -> None:
         import torch
 
-        self.n = n
         self.weight = float(weight)
         self.sigma = math.radians(sigma_deg)
         self.rot = torch.zeros(n, n, 3, 3, dtype=torch.float32)
