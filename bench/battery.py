@@ -6,6 +6,7 @@ on captures shot the ways people shoot them.
     python bench/battery.py report rows.jsonl ...
     python bench/battery.py again SET N DRAW [--runs 6]   # does the reference repeat there?
     python bench/battery.py bands SET ... [--photos 16] [--per-band 10] [--sets-n 5,10]
+    python bench/battery.py reach SET ... --rows rows.jsonl [--reach 45,60,90]
 
 A SET is a folder (images/, cameras_gt.json, optional masks/), optionally `@PX` (a copy with
 the long side at PX pixels, made once under --cache), `:nomask` (the masks left out) and
@@ -45,6 +46,10 @@ inliers, seconds a photo (extraction) and a pair (matching and verification). Wi
 `set_variants`: N evenly spaced photos reconstructed (`colmap_engine.reconstruct`) by SIFT
 alone, with the learned matches joined to SIFT's (the default, `learned_geometry.JOIN`), and
 with a database of the learned matches alone on every pair.
+
+`reach` (issue 47) estimates from the truth what geometry of a given reach could give on the
+battery's cells: pairs joined by a chain of pairs closer than the reach counted right, the
+others at the draw's learned rate (`reach`'s docstring).
 
 Rows are appended to --jsonl one per (set, N, draw, method) and skipped when already there, so
 a run can stop and go on. `report` prints the per-cell means with standard errors and checks the
@@ -777,6 +782,58 @@ def bands(args) -> None:
 # ---------------------------------------------------------------- renders
 
 
+# ---------------------------------------------------------------- reach
+
+
+def reach(args) -> None:
+    """What geometry of a given reach could give (issue 47): per cell, the mean over its draws
+    of the share of ordered pairs joined by a chain of pairs whose true angle is below the
+    reach (right, as a joint solve would chain them), the other pairs at the draw's learned
+    rate (its `learned` row in --rows); optimistic twice (no matcher is right on every pair
+    in reach, and the learned rate on far pairs is below its overall rate)."""
+    from scipy.sparse.csgraph import connected_components
+
+    rows: dict = {}
+    for f in args.rows:
+        for line in f.read_text().splitlines():
+            d = json.loads(line)
+            rows[d["set"], d["n"], d["draw"], d["method"]] = d
+    limits = [float(v) for v in args.reach.split(",")]
+    within: dict[float, list[float]] = {t: [] for t in limits}
+    est: dict[float, list[float]] = {t: [] for t in limits}
+    default, learned = [], []
+    for spec in args.sets:
+        label, root, _ = parse_set(spec, args.cache)
+        src = load_photo_set(root, box="whole")
+        for n in (int(v) for v in args.ns.split(",")):
+            if n > len(src):
+                continue
+            cell: dict[str, list[float]] = {"d": [], "l": []}
+            for draw, idx in draws(len(src), n, args.draws, args.seed):
+                R = [src.gt[src.names[int(k)]].R for k in idx]
+                A = np.array([[angle(R[j] @ R[i].T) for j in range(n)] for i in range(n)])
+                off = ~np.eye(n, dtype=bool)
+                rate = rows[label, n, draw, "learned"]["acc30"]
+                cell["l"].append(rate)
+                cell["d"].append(rows[label, n, draw, "default"]["acc30"])
+                for t in limits:
+                    _, comp = connected_components(A < t, directed=False)
+                    chained = (comp[:, None] == comp[None, :])[off].mean()
+                    cell.setdefault(f"w{t}", []).append((A < t)[off].mean())
+                    cell.setdefault(f"e{t}", []).append(chained + (1 - chained) * rate)
+            default.append(np.mean(cell["d"]))
+            learned.append(np.mean(cell["l"]))
+            for t in limits:
+                within[t].append(np.mean(cell[f"w{t}"]))
+                est[t].append(np.mean(cell[f"e{t}"]))
+    print(f"{len(default)} cells: default {100 * np.mean(default):.1f} %, learned alone "
+          f"{100 * np.mean(learned):.1f} % (mean Acc@30 of the rows)\n")
+    print("| reach | pairs within it | estimate of the mean Acc@30 |")
+    print("|---|---|---|")
+    for t in limits:
+        print(f"| {t:g}° | {100 * np.mean(within[t]):.1f} % | {100 * np.mean(est[t]):.1f} % |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -807,8 +864,18 @@ def main() -> None:
     b.add_argument("--per-band", type=int, default=10)
     b.add_argument("--sets-n", default="", help="N for the joined / separate comparison")
     b.add_argument("--seed", type=int, default=0)
+    c = sub.add_parser("reach", help="what geometry of a given reach could give (issue 47)")
+    c.add_argument("sets", nargs="+")
+    c.add_argument("--rows", type=Path, nargs="+", required=True, help="battery rows (jsonl)")
+    c.add_argument("--ns", default="3,5,10")
+    c.add_argument("--reach", default="45,60,90", help="degrees")
+    c.add_argument("--draws", type=int, default=4)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "relpose-battery")
     args = ap.parse_args()
-    if args.cmd == "bands":
+    if args.cmd == "reach":
+        reach(args)
+    elif args.cmd == "bands":
         bands(args)
     elif args.cmd == "render":
         from captures import render_all

@@ -235,3 +235,36 @@ def test_the_shortlist_keeps_each_unregistered_photos_best_partners():
     score = {p: float(sum(p)) for p in pairs}  # higher indices share more
     kept = shortlist(pairs, lambda a, b: score[a, b], {4, 5}, keep=2)
     assert kept == [(3, 4), (3, 5), (4, 5)]  # 4: (4, 5), (3, 4); 5: (4, 5), (3, 5)
+
+
+def test_the_pool_matches_the_pairs_as_one_at_a_time(far_view, fewer_points):
+    from PIL import Image
+
+    from relpose_cli.inference.learned_geometry import _in_pool
+
+    paths, _ = far_view
+    fe = frontends.load(CONF)
+    feats = [fe.features(np.asarray(Image.open(p).convert("L").resize(
+        fe.input_size(SIZE, SIZE)))) for p in paths]
+    pairs = [(0, 1), (1, 2), (2, 3), (0, 3), (1, 3)]
+    pooled = _in_pool(lambda p: fe.match(feats[p[0]], feats[p[1]]), pairs)
+    for (a, b), m in zip(pairs, pooled, strict=True):
+        assert np.array_equal(m, fe.match(feats[a], feats[b]))
+
+
+def test_a_matcher_failing_in_the_pool_is_one_warning_and_the_sift_result(
+        far_view, fewer_points, monkeypatch, caplog):
+    from relpose_cli.inference.colmap_engine import reconstruct
+    from relpose_cli.inference.frontends import xfeat
+
+    def fails(self, a, b):
+        raise RuntimeError("the matcher failed on a pair")
+
+    monkeypatch.setattr(xfeat.XFeatLighterGlue, "match", fails)
+    paths, _ = far_view
+    sizes = [(SIZE, SIZE)] * len(paths)
+    with caplog.at_level(logging.WARNING, logger="relpose"):
+        rec = reconstruct(paths, sizes, frontend=CONF)
+    warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 1 and "failed on a pair" in warnings[0].getMessage()
+    assert not rec.learned and len(rec.rotations) == 3

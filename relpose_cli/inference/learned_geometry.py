@@ -5,7 +5,8 @@ not all. Every photo is read once, as COLMAP read it (the staged copy: displayed
 the size cap), at the front end's `input_size` (at most `FrontendConf.resize_max` px), its
 keypoints kept inside the photo's COLMAP mask (`colmap_engine._write_masks`), with COLMAP's
 0.5-px pixel-centre offset. Each unregistered photo's SHORTLIST best partners (`shortlist`
-of `pairs_to_match`) are matched; their keypoints are appended to SIFT's in a copy of SIFT's
+of `pairs_to_match`) are matched (photos and pairs in a pool of threads, `_in_pool`); their
+keypoints are appended to SIFT's in a copy of SIFT's
 database and their matches to SIFT's of that pair (JOIN; else a database of the learned
 features alone). COLMAP's own verification (`pycolmap.verify_matches` on a pairs file) gives
 their two-view geometries, the incremental mapper runs on them, and its result is kept where
@@ -16,9 +17,11 @@ weight file, a photo the matcher fails on) is one warning line: SIFT's result st
 from __future__ import annotations
 
 import math
+import os
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +47,12 @@ AGREE_DEG = 5.0
 # the front end's cheap `similarity`: a pair costs it 0.7 s at 2,048 points (bench/battery.py
 # bands), so matching all 39 pairs of an unregistered photo at N = 10 took 7x SIFT's pipeline.
 SHORTLIST = 4
+# The photos and the pairs go to a pool of threads, one a core (at most MAX_WORKERS), each call
+# on one torch thread (the front end's own setting). On the 2-core machine LighterGlue took
+# 0.36 s a pair against 0.74 s one at a time and 0.41 s on two torch threads at idle; 0.70 /
+# 1.09 / 2.67 s beside one other busy process, 1.04 / 1.49 / 2.07 s beside two (buddha, 2,048
+# points); the matches bit for bit the same.
+MAX_WORKERS = 8
 
 
 def pairs_to_match(n: int, registered: Sequence[int], join: bool = True) -> list[tuple[int, int]]:
@@ -67,6 +76,16 @@ def shortlist(pairs: Sequence[tuple[int, int]], score, choosers: set[int] | None
     kept = {p for ranked in partners.values()
             for _, p in sorted(ranked, key=lambda x: -x[0])[:keep]}
     return [p for p in pairs if p in kept]
+
+
+def _in_pool(fn: Callable, items: Sequence) -> list:
+    """[fn(item) for item in items], the calls spread over a pool of threads (MAX_WORKERS)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    workers = max(1, min(len(items), cores or 1, MAX_WORKERS))
+    if workers == 1:
+        return [fn(item) for item in items]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, items))
 
 
 def _read(images: Path, name: str, masks: Path | None, size):
@@ -137,21 +156,25 @@ def _learned_database(pycolmap, conf_name, source, target, images, masks, names,
     start = time.perf_counter()
     frontend = frontends.load(conf_name)
     loaded = time.perf_counter()
-    feats, kept = [], []
-    for name in names:
+
+    def extract(name: str):
         small, (sx, sy), keep = _read(images, name, masks, frontend.input_size)
         f = frontend.features(small)
         f.keypoints = f.keypoints * (sx, sy)  # COLMAP pixels of the staged image
-        feats.append(f)
-        kept.append(set(_keypoints_in_mask(f.keypoints, keep).tolist()))
+        return f, set(_keypoints_in_mask(f.keypoints, keep).tolist())
+
+    photos = _in_pool(extract, names)
+    feats, kept = [f for f, _ in photos], [k for _, k in photos]
     extracted = time.perf_counter()
     if choosers is not None:
         pairs = shortlist(pairs, lambda a, b: frontend.similarity(feats[a], feats[b]), choosers)
-    matches = {}
-    for a, b in pairs:
+
+    def match(pair: tuple[int, int]) -> np.ndarray:
+        a, b = pair
         m = frontend.match(feats[a], feats[b])
-        inside = [k for k, (i, j) in enumerate(m) if i in kept[a] and j in kept[b]]
-        matches[a, b] = m[inside]
+        return m[[k for k, (i, j) in enumerate(m) if i in kept[a] and j in kept[b]]]
+
+    matches = dict(zip(pairs, _in_pool(match, pairs), strict=True))
     matched = time.perf_counter()
     verify = _write(pycolmap, source, target, names, feats, matches, join)
     pairs_file = target.with_suffix(".pairs.txt")

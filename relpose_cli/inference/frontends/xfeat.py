@@ -24,9 +24,10 @@ import torch
 from relpose_cli.inference.frontends import Features, FrontendConf
 
 WEIGHTS = ("xfeat.pt", "xfeat-lighterglue.pt")
-# torch threads while the front end runs: one. On the shared 2-core machine at load 4.6 a
-# LighterGlue pair (2 x 2,048 points) took 1.2-1.3 s on one thread and 2.7-5.1 s on two, an
-# XFeat photo 0.84 s against 1.89 s (their threads wait on each other when cores are busy).
+# torch threads a call: one (`learned_geometry` runs the calls in a pool, a thread a core). On
+# the shared 2-core machine at load 4.6 a LighterGlue pair (2 x 2,048 points) took 1.2-1.3 s on
+# one thread and 2.7-5.1 s on two, an XFeat photo 0.84 s against 1.89 s (their threads wait on
+# each other when cores are busy).
 THREADS = 1
 STRIDE = 32  # XFeat resizes its input to multiples of 32 px: the photo is read at such a size
 
