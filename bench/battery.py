@@ -779,9 +779,6 @@ def bands(args) -> None:
             print(f"<!-- {machine_load()} -->")
 
 
-# ---------------------------------------------------------------- renders
-
-
 # ---------------------------------------------------------------- reach
 
 
@@ -793,45 +790,44 @@ def reach(args) -> None:
     in reach, and the learned rate on far pairs is below its overall rate)."""
     from scipy.sparse.csgraph import connected_components
 
-    rows: dict = {}
+    rows = {}
     for f in args.rows:
         for line in f.read_text().splitlines():
             d = json.loads(line)
             rows[d["set"], d["n"], d["draw"], d["method"]] = d
     limits = [float(v) for v in args.reach.split(",")]
-    within: dict[float, list[float]] = {t: [] for t in limits}
-    est: dict[float, list[float]] = {t: [] for t in limits}
-    default, learned = [], []
+    cells = []  # a cell's means: default, learned, the share within each reach, each estimate
     for spec in args.sets:
         label, root, _ = parse_set(spec, args.cache)
         src = load_photo_set(root, box="whole")
         for n in (int(v) for v in args.ns.split(",")):
             if n > len(src):
                 continue
-            cell: dict[str, list[float]] = {"d": [], "l": []}
+            off = ~np.eye(n, dtype=bool)
+            per_draw = []
             for draw, idx in draws(len(src), n, args.draws, args.seed):
                 R = [src.gt[src.names[int(k)]].R for k in idx]
                 A = np.array([[angle(R[j] @ R[i].T) for j in range(n)] for i in range(n)])
-                off = ~np.eye(n, dtype=bool)
                 rate = rows[label, n, draw, "learned"]["acc30"]
-                cell["l"].append(rate)
-                cell["d"].append(rows[label, n, draw, "default"]["acc30"])
+                within, estimate = [], []
                 for t in limits:
                     _, comp = connected_components(A < t, directed=False)
                     chained = (comp[:, None] == comp[None, :])[off].mean()
-                    cell.setdefault(f"w{t}", []).append((A < t)[off].mean())
-                    cell.setdefault(f"e{t}", []).append(chained + (1 - chained) * rate)
-            default.append(np.mean(cell["d"]))
-            learned.append(np.mean(cell["l"]))
-            for t in limits:
-                within[t].append(np.mean(cell[f"w{t}"]))
-                est[t].append(np.mean(cell[f"e{t}"]))
-    print(f"{len(default)} cells: default {100 * np.mean(default):.1f} %, learned alone "
-          f"{100 * np.mean(learned):.1f} % (mean Acc@30 of the rows)\n")
+                    within.append((A < t)[off].mean())
+                    estimate.append(chained + (1 - chained) * rate)
+                per_draw.append([rows[label, n, draw, "default"]["acc30"], rate, *within,
+                                 *estimate])
+            cells.append(np.mean(per_draw, axis=0))
+    m = 100 * np.mean(cells, axis=0)
+    print(f"{len(cells)} cells: default {m[0]:.1f} %, learned alone {m[1]:.1f} % (mean Acc@30 "
+          "of the rows)\n")
     print("| reach | pairs within it | estimate of the mean Acc@30 |")
     print("|---|---|---|")
-    for t in limits:
-        print(f"| {t:g}° | {100 * np.mean(within[t]):.1f} % | {100 * np.mean(est[t]):.1f} % |")
+    for k, t in enumerate(limits):
+        print(f"| {t:g}° | {m[2 + k]:.1f} % | {m[2 + len(limits) + k]:.1f} % |")
+
+
+# ---------------------------------------------------------------- renders
 
 
 def main() -> None:
