@@ -613,6 +613,8 @@ def draw_pairs(R: Sequence[np.ndarray], per_band: int, seed: int
 
 def _sift(pycolmap, database: Path, images: Path, names, pairs_file: Path) -> dict:
     """COLMAP's SIFT on `names` and the pairs of `pairs_file`, verified with poses -> seconds."""
+    from relpose_cli.inference.learned_geometry import pose_verification
+
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = 1000
     t0 = time.perf_counter()
@@ -623,11 +625,9 @@ def _sift(pycolmap, database: Path, images: Path, names, pairs_file: Path) -> di
     t1 = time.perf_counter()
     pairing = pycolmap.ImportedPairingOptions()
     pairing.match_list_path = pairs_file
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.compute_relative_pose = True
-    verification.ransac.random_seed = 0
     pycolmap.match_image_pairs(database, pairing_options=pairing,
-                               verification_options=verification, device=pycolmap.Device.cpu)
+                               verification_options=pose_verification(pycolmap, 0),
+                               device=pycolmap.Device.cpu)
     return {"extract_s": t1 - t0, "match_s": time.perf_counter() - t1}
 
 

@@ -176,14 +176,11 @@ def _learned_database(pycolmap, conf_name, source, target, images, masks, names,
 
     matches = dict(zip(pairs, _in_pool(match, pairs), strict=True))
     matched = time.perf_counter()
-    verify = _write(pycolmap, source, target, names, feats, matches, join)
+    written = _write(pycolmap, source, target, names, feats, matches, join)
     pairs_file = target.with_suffix(".pairs.txt")
-    pairs_file.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in verify))
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = seed
-    verification.compute_relative_pose = True  # the pair's rotation (its default: False)
-    if verify:
-        pycolmap.verify_matches(target, pairs_file, verification)
+    pairs_file.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in written))
+    if verify and written:
+        pycolmap.verify_matches(target, pairs_file, pose_verification(pycolmap, seed))
     done = time.perf_counter()
     return {"frontend": conf_name, "pairs": len(pairs), "load_s": loaded - start,
             "extract_s": extracted - loaded, "match_s": matched - extracted,
@@ -236,6 +233,15 @@ def _write(pycolmap, source: Path, target: Path, names: Sequence[str], feats, ma
     finally:
         db.close()
     return written
+
+
+def pose_verification(pycolmap, seed: int):
+    """COLMAP's two-view verification options, RANSAC seeded, with each pair's relative pose
+    (`compute_relative_pose`, off by default): the rotations `two_view_rotations` reads."""
+    options = pycolmap.TwoViewGeometryOptions()
+    options.ransac.random_seed = seed
+    options.compute_relative_pose = True
+    return options
 
 
 def two_view_rotations(pycolmap, database: Path) -> dict[tuple[str, str], tuple]:

@@ -62,7 +62,7 @@ def verified_rotations(pycolmap, database: Path, work: Path, names: Sequence[str
 
 
 def _verified_rotations(pycolmap, database, work, names, registered, seed, min_inliers):
-    from relpose_cli.inference.learned_geometry import two_view_rotations
+    from relpose_cli.inference.learned_geometry import pose_verification, two_view_rotations
 
     index = {n: k for k, n in enumerate(names)}
     done = set(registered)
@@ -87,10 +87,7 @@ def _verified_rotations(pycolmap, database, work, names, registered, seed, min_i
         db.close()
     pairs_file = work / "two-view-pairs.txt"
     pairs_file.write_text("".join(f"{n1} {n2}\n" for n1, n2 in pairs))
-    options = pycolmap.TwoViewGeometryOptions()
-    options.ransac.random_seed = seed
-    options.compute_relative_pose = True
-    pycolmap.verify_matches(copy, pairs_file, options)
+    pycolmap.verify_matches(copy, pairs_file, pose_verification(pycolmap, seed))
     again = set(pairs)
     out: dict[tuple[int, int], TwoView] = {}
     for (n1, n2), (R, inliers, config) in two_view_rotations(pycolmap, copy).items():
